@@ -1,0 +1,26 @@
+"""Simulator backends behind the `SimBackend` interface; `make_backend` picks one by name."""
+
+from __future__ import annotations
+
+from scenerep.backends.base import SimBackend
+from scenerep.scenarios.catalog import ScenarioSpec
+
+BACKENDS = ("highway", "smarts")
+
+
+def make_backend(name: str, scenario: ScenarioSpec, split: str, **kwargs) -> SimBackend:
+    """Build backend `name` for a scenario and split (simulators are imported lazily)."""
+    if name == "highway":
+        from scenerep.backends.highway.backend import HighwayBackend
+
+        return HighwayBackend(scenario, split, **kwargs)
+    if name == "smarts":
+        try:
+            from scenerep.backends.smarts.backend import SmartsBackend  # type: ignore[import-not-found]
+        except ImportError as exc:
+            raise ValueError(
+                "backend 'smarts' is not available here: install the extra with "
+                "`pip install -e .[smarts]` (see the README)"
+            ) from exc
+        return SmartsBackend(scenario, split, **kwargs)
+    raise ValueError(f"unknown backend {name!r}; valid backends: {', '.join(BACKENDS)}")

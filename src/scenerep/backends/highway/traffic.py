@@ -1,0 +1,285 @@
+"""Stochastic traffic for the highway-env backend: paper Table I mapped onto IDM/MOBIL.
+
+SUMO's driver parameters (what the authors' scenarios randomise) and what each becomes
+here (`DriverParams.sample`):
+
+| SUMO / paper Table I                       | here                                                  |
+|--------------------------------------------|-------------------------------------------------------|
+| speedFactor ~ N(U(0.6, 1.0), 0.1)          | IDM desired speed = factor * lane speed limit          |
+| minGap ~ N(U(2, 4), 0.1) m                 | IDM jam distance s0                                   |
+| sigma (imperfection) ~ N(U[0.3,0.7], 0.1)  | dawdling: each step, acceleration -= sigma * a_max * U(0,1); |
+|                                            | and a perception lag: time headway T = 1 + sigma s     |
+| lcImpatience ~ U[0, 1]                     | MOBIL threshold and accepted braking: a vehicle that   |
+|                                            | waits grows impatient and accepts tighter gaps         |
+| lcCooperative ~ U[0, 1]                    | MOBIL politeness p                                    |
+| jmIgnoreFoeProb ~ U[0, 1]                  | at a junction conflict, the vehicle that should yield  |
+|                                            | ignores that foe with this probability (drawn once per |
+|                                            | pair), the ego included: traffic that does not yield   |
+| jmImpatience (impatience) ~ U[0, 1]        | shorter conflict look-ahead: 3 s * (1 - 0.6 impatience) |
+
+Four driver types per episode, a quarter of the traffic each, each type's means drawn
+afresh, then each vehicle's values drawn around its type's (the authors' SUMO set-up).
+As in SUMO's default (no junction collision checks between traffic), traffic vehicles do
+not crash into each other: only collisions that involve the ego are detected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
+
+from scenerep.scenarios.catalog import DriverDistribution
+
+
+@dataclass
+class DriverParams:
+    """One traffic driver's behaviour parameters (see the module table)."""
+
+    speed_factor: float
+    min_gap: float
+    imperfection: float
+    lc_impatience: float
+    cooperativeness: float
+    ignore_foe_prob: float
+    junction_impatience: float
+
+    @staticmethod
+    def sample_types(dist: DriverDistribution, rng: np.random.Generator, n_types: int = 4):
+        """Draw the means of `n_types` driver types (one traffic variant)."""
+        return [
+            dict(
+                speed_factor=rng.uniform(*dist.speed_factor),
+                min_gap=rng.uniform(*dist.min_gap),
+                imperfection=rng.uniform(*dist.imperfection),
+                lc_impatience=rng.uniform(*dist.lc_impatience),
+                cooperativeness=rng.uniform(*dist.cooperativeness),
+                ignore_foe_prob=rng.uniform(*dist.ignore_foe_prob),
+                junction_impatience=rng.uniform(*dist.junction_impatience),
+            )
+            for _ in range(n_types)
+        ]
+
+    @staticmethod
+    def sample(type_means: dict, dist: DriverDistribution, rng: np.random.Generator) -> "DriverParams":
+        """Draw one vehicle's parameters around its type's means (sigma 0.1, as in SUMO)."""
+        s = dist.sigma
+        return DriverParams(
+            speed_factor=float(np.clip(rng.normal(type_means["speed_factor"], s), 0.3, 1.3)),
+            min_gap=float(np.clip(rng.normal(type_means["min_gap"], s), 0.5, 6.0)),
+            imperfection=float(np.clip(rng.normal(type_means["imperfection"], s), 0.0, 1.0)),
+            lc_impatience=type_means["lc_impatience"],
+            cooperativeness=type_means["cooperativeness"],
+            ignore_foe_prob=type_means["ignore_foe_prob"],
+            junction_impatience=type_means["junction_impatience"],
+        )
+
+
+def _candidate_lanes(vehicle: ControlledVehicle) -> list:
+    """Lanes a vehicle can be on after one step: its lanes now, their side lanes and
+    successors. Looking only at these (instead of the whole network) keeps
+    `on_state_update` cheap, and it cannot snap onto a crossing lane in a junction."""
+    net = vehicle.road.network
+    out = []
+    for idx in {vehicle.lane_index, vehicle.target_lane_index}:
+        if idx is None:
+            continue
+        out.append(idx)
+        _from, _to, _ = idx
+        out.extend((_from, _to, i) for i in range(len(net.graph[_from][_to])))
+        for nxt, lanes in net.graph.get(_to, {}).items():
+            out.extend((_to, nxt, i) for i in range(len(lanes)))
+    return list(dict.fromkeys(out))
+
+
+def _update_lane(vehicle: ControlledVehicle) -> None:
+    """Closest lane among the candidate lanes, weighting heading as highway-env does."""
+    net = vehicle.road.network
+    best, best_d = None, np.inf
+    for idx in _candidate_lanes(vehicle):
+        d = net.get_lane(idx).distance_with_heading(vehicle.position, vehicle.heading, 0.2)
+        if d < best_d:
+            best, best_d = idx, d
+    vehicle.lane_index = best
+    vehicle.lane = net.get_lane(best)
+
+
+class TrafficVehicle(IDMVehicle):
+    """IDM/MOBIL driver with the stochastic parameters of `DriverParams`.
+
+    Adds two things to highway-env's IDMVehicle: imperfection (random dawdling), and a
+    strategic lane change: a vehicle whose route needs another lane of this road to reach
+    its next road changes towards it, accepting tighter gaps the closer it gets to the end
+    of the road (weaving in the double merge, lining up for a roundabout exit).
+    """
+
+    def __init__(self, road: Road, position, heading=0.0, speed=0.0, **kwargs):
+        self.params: DriverParams | None = None
+        super().__init__(road, position, heading, speed, **kwargs)
+        self.rng: np.random.Generator = np.random.default_rng(0)
+        self.is_yielding = False
+        self.wait_time = 0.0
+
+    def configure(self, params: DriverParams, rng: np.random.Generator) -> "TrafficVehicle":
+        """Apply one driver's parameters to the IDM/MOBIL constants of this vehicle."""
+        self.params = params
+        self.rng = rng
+        self.DISTANCE_WANTED = params.min_gap + self.LENGTH
+        self.TIME_WANTED = 1.0 + params.imperfection
+        self.POLITENESS = params.cooperativeness
+        self.LANE_CHANGE_MIN_ACC_GAIN = 0.2 * (1.0 - params.lc_impatience)
+        self.LANE_CHANGE_MAX_BRAKING_IMPOSED = 2.0 + 2.0 * params.lc_impatience
+        self.cruise_speed = params.speed_factor * self.lane.speed_limit
+        self.target_speed = self.cruise_speed
+        return self
+
+    def on_state_update(self) -> None:
+        if self.road:
+            _update_lane(self)
+
+    def act(self, action=None) -> None:
+        if not self.is_yielding:
+            self.target_speed = self.cruise_speed
+        super().act()
+        if self.params is not None and self.action:
+            dawdle = self.params.imperfection * self.COMFORT_ACC_MAX * self.rng.random()
+            self.action["acceleration"] = float(
+                np.clip(self.action["acceleration"] - dawdle, -self.ACC_MAX, self.ACC_MAX)
+            )
+        if self.is_yielding:
+            self.action["acceleration"] = min(self.action["acceleration"], -self.ACC_MAX * 0.5)
+        # Brake to a stop, never into reverse (dawdling and yielding only slow a car down).
+        self.action["acceleration"] = max(self.action["acceleration"], -max(self.speed, 0.0) / 0.1)
+
+    def step(self, dt: float) -> None:
+        self.wait_time = self.wait_time + dt if self.speed < 0.5 else 0.0
+        super().step(dt)
+
+    def change_lane_policy(self) -> None:
+        if self.lane_index == self.target_lane_index and self._strategic_change():
+            return
+        super().change_lane_policy()
+
+    def _strategic_change(self) -> bool:
+        """Change towards the lane this road's end connects to the route's next road."""
+        if not self.route or len(self.route) < 2 or self.lane_index is None:
+            return False
+        _from, _to, _id = self.lane_index
+        nxt = next((r for r in self.route if r[0] == _to), None)
+        if nxt is None:
+            return False
+        net = self.road.network
+        lanes_here = net.graph[_from][_to]
+        good = [i for i in range(len(lanes_here)) if _connects(net, (_from, _to, i), nxt[:2])]
+        if not good or _id in good:
+            return False
+        want = min(good, key=lambda i: abs(i - _id))
+        step_id = _id + int(np.sign(want - _id))
+        lane = net.get_lane(self.lane_index)
+        remaining = lane.length - lane.local_coordinates(self.position)[0]
+        urgency = float(np.clip(1.0 - remaining / 60.0, 0.0, 1.0))
+        target = (_from, _to, step_id)
+        new_pre, new_fol = self.road.neighbour_vehicles(self, target)
+        braking_ok = self.LANE_CHANGE_MAX_BRAKING_IMPOSED * (1.0 + 2.0 * urgency)
+        if new_fol is not None:
+            a_fol = self.acceleration(ego_vehicle=new_fol, front_vehicle=self)
+            if a_fol < -braking_ok:
+                return True  # wait for a gap, keep the lane
+        if new_pre is not None and self.lane_distance_to(new_pre) < self.LENGTH:
+            return True
+        self.target_lane_index = target
+        return True
+
+
+def _connects(net, lane_index, next_road: tuple[str, str]) -> bool:
+    """Whether the end of `lane_index` meets the start of a lane of `next_road`."""
+    end = net.get_lane(lane_index).position(net.get_lane(lane_index).length, 0)
+    return any(
+        np.linalg.norm(lane.position(0, 0) - end) < 1.0 for lane in net.graph[next_road[0]][next_road[1]]
+    )
+
+
+class JunctionRoad(Road):
+    """A road whose junction conflicts are resolved by priority, with ignored foes.
+
+    Twice a second, every pair of vehicles whose constant-speed predictions overlap
+    within the look-ahead is a conflict: the one on the lower-priority lane (equal
+    priority: the one behind) yields, unless it ignores that foe. Only the ego's
+    collisions are detected (SUMO's default for traffic).
+    """
+
+    REGULATION_PERIOD = 5  # simulation steps (0.5 s at 10 Hz)
+    TIMES = np.arange(0.25, 3.01, 0.25)
+
+    def __init__(self, network, np_random, rng: np.random.Generator):
+        super().__init__(network=network, vehicles=[], np_random=np_random, record_history=False)
+        self.rng = rng
+        self.ego = None
+        self.steps = 0
+        self._ignores: dict[tuple[int, int], bool] = {}
+
+    def step(self, dt: float) -> None:
+        self.steps += 1
+        if self.steps % self.REGULATION_PERIOD == 0:
+            self.enforce_road_rules()
+        for v in self.vehicles:
+            v.step(dt)
+        ego = self.ego
+        if ego is not None:
+            for other in self.vehicles:
+                if other is not ego:
+                    ego.handle_collisions(other, dt)
+
+    def _ignores_foe(self, v: TrafficVehicle, foe) -> bool:
+        key = (id(v), id(foe))
+        if key not in self._ignores:
+            p = v.params.ignore_foe_prob if v.params else 0.0
+            self._ignores[key] = bool(self.rng.random() < p)
+        return self._ignores[key]
+
+    def enforce_road_rules(self) -> None:
+        vs = self.vehicles
+        for v in vs:
+            if isinstance(v, TrafficVehicle):
+                v.is_yielding = False
+        if len(vs) < 2:
+            return
+        pos_N2 = np.array([v.position for v in vs])
+        vel_N2 = np.array([v.velocity for v in vs])
+        horizon_N = np.array(
+            [3.0 * (1.0 - 0.6 * v.params.junction_impatience) if getattr(v, "params", None) else 3.0 for v in vs]
+        )
+        t_T = self.TIMES
+        fut_NT2 = pos_N2[:, None, :] + vel_N2[:, None, :] * t_T[None, :, None]
+        near = np.hypot(*(pos_N2[:, None] - pos_N2[None]).transpose(2, 0, 1)) < 40.0
+        np.fill_diagonal(near, False)
+        ii, jj = np.nonzero(np.triu(near))
+        if len(ii) == 0:
+            return
+        d_PT = np.linalg.norm(fut_NT2[ii] - fut_NT2[jj], axis=-1)
+        hor_P = np.minimum(horizon_N[ii], horizon_N[jj])
+        hit_P = ((d_PT < 4.0) & (t_T[None] <= hor_P[:, None])).any(axis=1)
+        for i, j in zip(ii[hit_P], jj[hit_P]):
+            a, b = vs[i], vs[j]
+            if a.lane_index[:2] == b.lane_index[:2] or _same_lane_chain(a, b):
+                continue  # car following handles vehicles on the same road
+            yielder, foe = self._who_yields(a, b)
+            if isinstance(yielder, TrafficVehicle) and not self._ignores_foe(yielder, foe):
+                yielder.is_yielding = True
+                yielder.target_speed = 0.0
+
+    @staticmethod
+    def _who_yields(a, b):
+        pa, pb = a.lane.priority, b.lane.priority
+        if pa != pb:
+            return (a, b) if pa < pb else (b, a)
+        return (a, b) if a.front_distance_to(b) > b.front_distance_to(a) else (b, a)
+
+
+def _same_lane_chain(a, b) -> bool:
+    """Whether one vehicle's lane leads straight into the other's (a queue, not a conflict)."""
+    la, lb = a.lane_index, b.lane_index
+    return la[1] == lb[0] or lb[1] == la[0]

@@ -1,0 +1,153 @@
+"""`scenerep` command line: scenarios, evaluate, train, bench, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from scenerep.backends import BACKENDS
+from scenerep.scenarios.catalog import SCENARIOS, SPLITS, get_scenario
+
+
+def _scenario(name: str) -> str:
+    try:
+        return get_scenario(name).name
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _agent(name: str) -> str:
+    from scenerep.agents.registry import check_agent
+
+    try:
+        return check_agent(name)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    print(f"backends: {', '.join(BACKENDS)} (smarts needs the [smarts] extra)\n")
+    print(f"{'name':<14}{'gym id':<26}{'max steps':>10}  description")
+    for s in SCENARIOS.values():
+        print(f"{s.name:<14}{s.gym_id:<26}{s.max_steps:>10}  {s.description}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from scenerep.evaluation import evaluate, format_table
+
+    env_kwargs = {"frame_skip": args.frame_skip}
+    if args.run is not None:
+        from scenerep.training.runs import load_run_policy
+
+        make_policy, agent_name, run_cfg = load_run_policy(Path(args.run), args.checkpoint, args.device)
+        scenario = args.scenario or run_cfg["env"]["scenario"]
+        backend = args.backend or run_cfg["env"]["backend"]
+        env_kwargs = {"frame_skip": run_cfg["env"]["frame_skip"], "state": run_cfg["env"]["state"]}
+    else:
+        if args.agent is None:
+            print("error: give --agent NAME (rule-based) or --run RUN (a trained agent)", file=sys.stderr)
+            return 2
+        from scenerep.agents.registry import make_rule_based
+
+        agent_name = args.agent
+        scenario = args.scenario or "left_turn"
+        backend = args.backend or "highway"
+
+        def make_policy(env):
+            return make_rule_based(agent_name, env)
+
+    out = Path(args.out) if args.out else None
+    summary = evaluate(make_policy, scenario, args.split, args.episodes, args.seed, out, backend,
+                       args.render, agent_name, env_kwargs)
+    print(format_table(summary))
+    if out is not None:
+        print(f"wrote {out / 'eval.json'} and {out / 'episodes.csv'}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "env":
+        from scenerep.bench.env import bench_env
+
+        result = bench_env(args.scenario, args.backend, args.steps)
+    else:
+        from scenerep.bench.learner import bench_learner
+
+        result = bench_learner(device=args.device)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from scenerep.training.runs import train_from_args
+
+    return train_from_args(args)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from scenerep.training.runs import demo
+
+    return demo(Path(args.out))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="scenerep", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("scenarios", help="list the scenarios and backends")
+    s.set_defaults(func=cmd_scenarios)
+
+    e = sub.add_parser("evaluate", help="evaluate an agent on a scenario split")
+    e.add_argument("--agent", type=_agent, help="a rule-based agent (rdm, careful)")
+    e.add_argument("--run", help="a training run folder: evaluates its best checkpoint")
+    e.add_argument("--checkpoint", default="best", choices=("best", "last"))
+    e.add_argument("--scenario", type=_scenario, help=f"one of: {', '.join(SCENARIOS)}")
+    e.add_argument("--backend", choices=BACKENDS)
+    e.add_argument("--split", default="test", choices=SPLITS)
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--seed", type=int, default=0, help="seed of the agent's own randomness")
+    e.add_argument("--frame-skip", type=int, default=1, help="simulation steps per decision")
+    e.add_argument("--render", type=int, default=0, metavar="N", help="write N episode videos (GIF)")
+    e.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    e.add_argument("--out", help="folder for eval.json, episodes.csv, trajectories/, videos/")
+    e.set_defaults(func=cmd_evaluate)
+
+    b = sub.add_parser("bench", help="speed benchmarks (print ratios measured in one run)")
+    b.add_argument("what", choices=("env", "learner"))
+    b.add_argument("--scenario", type=_scenario, action="append",
+                   help="scenario(s) for `bench env` (default: the paper's five)")
+    b.add_argument("--backend", default="highway", choices=BACKENDS)
+    b.add_argument("--steps", type=int, default=300, help="steps per scenario for `bench env`")
+    b.add_argument("--device", default="cpu", choices=("auto", "cpu", "cuda"))
+    b.add_argument("--json", help="also write the numbers to this JSON file")
+    b.set_defaults(func=cmd_bench)
+
+    try:
+        from scenerep.training.runs import add_train_arguments
+    except ImportError:  # the learner is not importable (should not happen in a full install)
+        add_train_arguments = None
+    if add_train_arguments is not None:
+        t = sub.add_parser("train", help="train a learned agent")
+        add_train_arguments(t)
+        t.set_defaults(func=cmd_train)
+        d = sub.add_parser("demo", help="short training + test evaluation + a rendered episode")
+        d.add_argument("--out", default="runs/demo")
+        d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,179 @@
+"""`ScenarioEnv`: one urban scenario as a gymnasium environment, on any backend.
+
+Observation: the paper's scene state (`scenerep.scene.spaces`). Action: the hybrid action
+(`scenerep.envs.action`). Reward: Eq. 15 (+1 target, -1 collision or leaving the viable
+routes, else 0). Every episode ends with one outcome in `info["outcome"]`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from scenerep.backends import make_backend
+from scenerep.backends.base import SimError
+from scenerep.envs.action import action_space, decode_action
+from scenerep.scenarios.catalog import get_scenario
+from scenerep.scene.outcome import Outcome, OutcomeJudge, reward
+from scenerep.scene.spaces import StateConfig, observation_space
+from scenerep.scene.state import SceneStateBuilder
+
+
+class ScenarioEnv(gym.Env):
+    """A scenario of the paper with its train or test split.
+
+    `reset(seed=i)` starts episode i of the split (the same traffic for every agent);
+    `reset()` without a seed draws the next episode index from the env's generator.
+    The agent decides every `frame_skip` simulation steps of 0.1 s.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        scenario: str = "left_turn",
+        split: str = "train",
+        backend: str = "highway",
+        frame_skip: int = 1,
+        render_mode: str | None = None,
+        state: StateConfig | dict | None = None,
+        backend_kwargs: dict | None = None,
+        **state_kwargs: Any,
+    ) -> None:
+        self.spec_ = get_scenario(scenario)
+        if split not in self.spec_.splits:
+            raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(self.spec_.splits)}")
+        if frame_skip < 1:
+            raise ValueError(f"frame_skip must be >= 1, got {frame_skip}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"unknown render_mode {render_mode!r}; valid: 'rgb_array' or None")
+        if isinstance(state, dict):
+            state = StateConfig(**state)
+        self.state_cfg = state or StateConfig(**state_kwargs)
+        self.split = split
+        self.frame_skip = frame_skip
+        self.render_mode = render_mode
+        self.backend_name = backend
+        self._backend_kwargs = backend_kwargs or {}
+        self.backend = make_backend(backend, self.spec_, split, **self._backend_kwargs)
+        self.judge = OutcomeJudge(self.backend.lane_graph, self.backend.mission, self.spec_.max_steps)
+        self.builder = SceneStateBuilder(self.state_cfg)
+        self.observation_space = observation_space(self.state_cfg)
+        self.action_space = action_space()
+        self.sim_steps = 0
+        self.episode_index = -1
+        self._obs: dict[str, np.ndarray] | None = None
+        self._done = True
+        self._ego_lane: tuple[str, float] | None = None
+        self.episode_seed = -1
+
+    @property
+    def scenario(self) -> str:
+        return self.spec_.name
+
+    def config(self) -> dict:
+        """Everything that defines this environment, for a run's saved config."""
+        return {
+            "scenario": self.spec_.name,
+            "split": self.split,
+            "backend": self.backend_name,
+            "frame_skip": self.frame_skip,
+            "state": asdict(self.state_cfg),
+            "backend_kwargs": dict(self._backend_kwargs),
+        }
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            index = int(seed)
+        else:
+            index = int(self.np_random.integers(0, 2**30))
+        self.episode_index = index
+        self.episode_seed = self.spec_.episode_seed(self.split, index)
+        try:
+            self.backend.reset(self.episode_seed)
+        except SimError:
+            self._rebuild_backend()
+            self.backend.reset(self.episode_seed)
+        self.builder.reset()
+        self.builder.record(self.backend.vehicles())
+        self._ego_lane = self.backend.ego_lane()
+        self.sim_steps = 0
+        self._done = False
+        self._obs = self._observe()
+        return self._obs, self._info(None)
+
+    def step(self, action):
+        if self._done:
+            raise RuntimeError("step() called after the episode ended; call reset() first")
+        target_speed, lane_change = decode_action(action)
+        outcome = None
+        for _ in range(self.frame_skip):
+            self.backend.act(target_speed, lane_change)
+            try:
+                self.backend.step()
+            except SimError as exc:
+                outcome = Outcome.SIM_ERROR
+                self._sim_error = str(exc)
+                self._rebuild_backend()
+                break
+            self.sim_steps += 1
+            self.builder.record(self.backend.vehicles())
+            self._ego_lane = self.backend.ego_lane()
+            outcome = self.judge.judge(
+                self._ego_lane,
+                self.backend.ego_collided(),
+                self.backend.ego_off_road(),
+                self.sim_steps,
+            )
+            if outcome is not None:
+                break
+        if outcome is not Outcome.SIM_ERROR:
+            self._obs = self._observe()
+        self._done = outcome is not None
+        terminated = bool(outcome is not None and outcome.terminated)
+        truncated = bool(outcome is not None and outcome.truncated)
+        return self._obs, reward(outcome), terminated, truncated, self._info(outcome)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self.backend.render()
+
+    def close(self) -> None:
+        self.backend.close()
+
+    # ---------------------------------------------------------------- internals
+    def _rebuild_backend(self) -> None:
+        """A crashed simulator is closed and built anew; the next reset starts cleanly."""
+        try:
+            self.backend.close()
+        finally:
+            self.backend = make_backend(self.backend_name, self.spec_, self.split, **self._backend_kwargs)
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        return self.builder.observation(self.backend.lane_graph, self.judge.viable_lanes)
+
+    def _info(self, outcome: Outcome | None) -> dict[str, Any]:
+        x, y, h = self.builder.ego_world_pose()
+        info: dict[str, Any] = {
+            "scenario": self.spec_.name,
+            "episode_index": self.episode_index,
+            "episode_seed": self.episode_seed,
+            "sim_steps": self.sim_steps,
+            "time_s": self.sim_steps * self.backend.dt,
+            "ego_pose": np.array([x, y, h]),
+            "ego_speed": float(np.hypot(*self.backend.vehicles().velocity_N2[0]))
+            if outcome is not Outcome.SIM_ERROR
+            else 0.0,
+            "ego_lane": self._ego_lane[0] if self._ego_lane is not None else None,
+            "ego_lane_s": self._ego_lane[1] if self._ego_lane is not None else None,
+            "outcome": outcome.value if outcome is not None else None,
+        }
+        if outcome is Outcome.SUCCESS:
+            info["completion_time_s"] = self.sim_steps * self.backend.dt
+        return info

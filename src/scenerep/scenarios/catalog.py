@@ -1,0 +1,151 @@
+"""The paper's five urban scenarios (Section IV-A, Table I), backend-neutral.
+
+A scenario here is what every backend must agree on: episode limits, traffic volume, the
+driver-parameter distributions of each split, and the episode seeds. Road geometry lives
+with each backend (it is built from the simulator's own primitives), described in the
+backend's module and in the README.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+SPLITS = ("train", "test")
+SIM_DT = 0.1  # s: the paper's simulation interval
+
+
+@dataclass(frozen=True)
+class DriverDistribution:
+    """Ranges the driver-type means are drawn from (uniform), per paper Table I and the
+    authors' SUMO set-up; `sigma` is the per-vehicle spread around a type's mean."""
+
+    speed_factor: tuple[float, float] = (0.6, 1.0)
+    min_gap: tuple[float, float] = (2.0, 4.0)
+    imperfection: tuple[float, float] = (0.3, 0.7)
+    lc_impatience: tuple[float, float] = (0.0, 1.0)
+    cooperativeness: tuple[float, float] = (0.0, 1.0)
+    ignore_foe_prob: tuple[float, float] = (0.0, 1.0)
+    junction_impatience: tuple[float, float] = (0.0, 1.0)
+    sigma: float = 0.1
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    """One split: its driver distribution and the offset of its episode seeds."""
+
+    drivers: DriverDistribution
+    seed_offset: int
+
+
+#: Train uses the paper's Table I ranges. Test uses "different settings for parameters in
+#: Table I in terms of randomness": imperfection shifted up, a narrower band of speed
+#: factors around a higher mean, more impatient junction behaviour.
+TRAIN = SplitSpec(DriverDistribution(), seed_offset=0)
+TEST = SplitSpec(
+    DriverDistribution(
+        speed_factor=(0.7, 1.0),
+        imperfection=(0.35, 0.75),
+        junction_impatience=(0.2, 1.0),
+    ),
+    seed_offset=1,
+)
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """One urban scenario."""
+
+    name: str
+    gym_id: str
+    description: str
+    max_steps: int
+    """Episode limit in simulation steps (0.1 s)."""
+    warmup_s: float
+    """Traffic is simulated this long before the ego enters."""
+    flow_rate: float
+    """Vehicles per hour on each traffic flow (see the backend for the flows)."""
+    splits: dict[str, SplitSpec] = field(default_factory=lambda: {"train": TRAIN, "test": TEST})
+
+    def episode_seed(self, split: str, index: int) -> int:
+        """Seed of episode `index` of `split`: train seeds are even, test seeds odd, so
+        the two splits never share one, and every agent meets the same episodes."""
+        if split not in self.splits:
+            raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(self.splits)}")
+        if index < 0:
+            raise ValueError(f"episode index must be >= 0, got {index}")
+        return 2 * index + self.splits[split].seed_offset
+
+    @staticmethod
+    def split_of_seed(seed: int) -> str:
+        """The split a seed belongs to (inverse of `episode_seed`)."""
+        return "train" if seed % 2 == 0 else "test"
+
+
+SCENARIOS: dict[str, ScenarioSpec] = {
+    s.name: s
+    for s in (
+        ScenarioSpec(
+            "left_turn",
+            "scenerep/LeftTurn-v0",
+            "Unprotected left turn from a 2-lane minor road across a 4-lane two-way major road "
+            "onto its westbound rightmost lane, unsignalised T-junction, heavy traffic.",
+            max_steps=400,
+            warmup_s=15.0,
+            flow_rate=100.0,
+        ),
+        ScenarioSpec(
+            "double_merge",
+            "scenerep/DoubleMerge-v0",
+            "2-lane segment with two entrances and two exits whose flows weave; the ego "
+            "enters at A (left) and must leave at exit B (straight on, right lane).",
+            max_steps=400,
+            warmup_s=15.0,
+            flow_rate=100.0,
+        ),
+        ScenarioSpec(
+            "roundabout_a",
+            "scenerep/RoundaboutA-v0",
+            "4-arm 2-lane roundabout, dense traffic; enter from the east, take the 1st exit (north).",
+            max_steps=400,
+            warmup_s=30.0,
+            flow_rate=80.0,
+        ),
+        ScenarioSpec(
+            "roundabout_b",
+            "scenerep/RoundaboutB-v0",
+            "4-arm 2-lane roundabout, dense traffic; enter from the east, take the 2nd exit (west).",
+            max_steps=600,
+            warmup_s=30.0,
+            flow_rate=80.0,
+        ),
+        ScenarioSpec(
+            "roundabout_c",
+            "scenerep/RoundaboutC-v0",
+            "4-arm 2-lane roundabout, dense traffic; enter from the east, take the 3rd exit (south).",
+            max_steps=800,
+            warmup_s=30.0,
+            flow_rate=80.0,
+        ),
+        ScenarioSpec(
+            "overtake",
+            "scenerep/Overtake-v0",
+            "Small learning task (not from the paper): a straight 2-lane road where a slow car "
+            "ahead must be passed, or the time limit runs out.",
+            max_steps=250,
+            warmup_s=0.0,
+            flow_rate=0.0,
+        ),
+    )
+}
+
+PAPER_SCENARIOS = ("left_turn", "double_merge", "roundabout_a", "roundabout_b", "roundabout_c")
+
+
+def get_scenario(name: str) -> ScenarioSpec:
+    """Look a scenario up by name, with an error listing the valid ones."""
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIOS)}"
+        ) from None
