@@ -126,17 +126,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", help="also write the numbers to this JSON file")
     b.set_defaults(func=cmd_bench)
 
-    try:
-        from scenerep.training.runs import add_train_arguments
-    except ImportError:  # the learner is not importable (should not happen in a full install)
-        add_train_arguments = None
-    if add_train_arguments is not None:
-        t = sub.add_parser("train", help="train a learned agent")
-        add_train_arguments(t)
-        t.set_defaults(func=cmd_train)
-        d = sub.add_parser("demo", help="short training + test evaluation + a rendered episode")
-        d.add_argument("--out", default="runs/demo")
-        d.set_defaults(func=cmd_demo)
+    from scenerep.training.runs import add_train_arguments
+
+    t = sub.add_parser("train", help="train a learned agent (Algorithm 1)")
+    add_train_arguments(t)
+    t.set_defaults(func=cmd_train)
+    d = sub.add_parser("demo", help="short training + test evaluation + a rendered episode")
+    d.add_argument("--out", default="runs/demo")
+    d.set_defaults(func=cmd_demo)
     return p
 
 

@@ -130,8 +130,8 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "overtake",
             "scenerep/Overtake-v0",
             "Small learning task (not from the paper): a straight 2-lane road where a slow car "
-            "ahead must be passed, or the time limit runs out.",
-            max_steps=250,
+            "ahead must be passed without collision before the time limit.",
+            max_steps=150,
             warmup_s=0.0,
             flow_rate=0.0,
         ),

@@ -195,13 +195,17 @@ def roundabout(rate: float, exit_arm: str) -> Layout:
 
 
 def overtake(rate: float) -> Layout:
-    """Straight 2-lane one-way road of 200 m with a slow car ahead in the ego's lane."""
+    """Small learning task: a straight 2-lane one-way road; a slow car (2.5 m/s) starts about
+    22 m ahead in the ego's lane. Success at 50 m within 15 s: pass it on the left, or keep
+    a speed that reaches the line before catching it up. A uniformly random policy succeeds
+    in about a third of the episodes and collides in the rest."""
     net = RoadNetwork()
     for i, y in enumerate((0.5 * W, -0.5 * W)):
-        _straight(net, "s", "m", [0.0, y], [150.0, y], (S, C) if i == 0 else (C, S), speed=13.9)
-        _straight(net, "m", "t", [150.0, y], [200.0, y], (S, C) if i == 0 else (C, S), speed=13.9)
-    return Layout(net, [], ("s", "m", 0), (0.0, 10.0), "t", [("m", "t", 0), ("m", "t", 1)],
-                  target_s=0.0, speed_limit=13.9, static_vehicles=[(("s", "m", 0), 30.0, 3.0)])
+        lines = (S, C) if i == 0 else (C, S)
+        _straight(net, "s", "m", [0.0, y], [50.0, y], lines, speed=13.9)
+        _straight(net, "m", "t", [50.0, y], [90.0, y], lines, speed=13.9)
+    return Layout(net, [], ("s", "m", 0), (0.0, 5.0), "t", [("m", "t", 0), ("m", "t", 1)],
+                  target_s=0.0, speed_limit=13.9, static_vehicles=[(("s", "m", 0), 22.0, 2.5)])
 
 
 def build(name: str, rate: float) -> Layout:

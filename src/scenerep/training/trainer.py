@@ -1,0 +1,339 @@
+"""The training loop of Algorithm 1, shared by every learned agent: act, store, update, log,
+checkpoint, resume.
+
+Episode i of a run uses the train-split episode `seed * EPISODES_PER_SEED + i`, so a run is
+reproducible from its seed and episode counter alone and no simulator state is saved.
+Checkpoints are written at episode boundaries; `resume=True` continues from the last one
+(models, optimisers, alpha, replay buffer, RNG states and counters), and with one torch
+thread on CPU ends with exactly the parameters of an uninterrupted run.
+
+With `overlap` (default) the simulator steps in a worker thread while the learner
+updates in the main thread (torch releases the GIL in its kernels), so the two cores work
+at once. The update at step t then samples the buffer as it was before transition t is
+added; the order of every operation is fixed, so runs stay deterministic.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import scenerep
+from scenerep.agents.sac import NonFiniteLossError, SceneRepAgent, make_agent
+from scenerep.envs.scenario_env import ScenarioEnv
+from scenerep.evaluation import git_commit
+from scenerep.scene.spaces import StateConfig
+from scenerep.training.checkpoint import load_checkpoint, save_checkpoint
+from scenerep.training.config import AgentConfig
+from scenerep.training.replay import ReplayBuffer
+
+EPISODES_PER_SEED = 1_000_000
+WINDOW = 20  # episodes over which training success rates are measured (the paper's)
+LOSS_KEYS = ("loss_critic", "loss_actor", "loss_alpha", "loss_slt", "alpha", "entropy", "q_mean")
+PROGRESS_FIELDS = (
+    "step", "episodes", "success_rate", "collision_rate", "stagnation_rate", "off_route_rate",
+    *LOSS_KEYS, "steps_per_s", "wall_s",
+)
+
+
+@dataclass
+class TrainConfig:
+    """One training run (the learner's own settings are in `AgentConfig`)."""
+
+    agent: str = "scenerep"
+    """Preset: scenerep, mst, mst-no-ego-routes, mst-no-routes, slt-no-routes."""
+    scenario: str = "left_turn"
+    """Scenario name (train split)."""
+    backend: str = "highway"
+    """Simulator backend."""
+    steps: int = 100_000
+    """Agent steps to train for (N_train, Table II)."""
+    seed: int = 0
+    """Run seed: network initialisation, exploration, replay sampling and the episodes."""
+    frame_skip: int = 1
+    """Simulation steps (0.1 s) per agent decision."""
+    device: str = "auto"
+    """auto, cpu or cuda."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default; 1 makes CPU runs bit-reproducible)."""
+    overlap: bool = True
+    """Step the simulator in a worker thread while the learner updates."""
+    log_every: int = 200
+    """Agent steps between progress.csv rows."""
+    checkpoint_every: int = 10
+    """Episodes between checkpoints of `last` (a checkpoint also closes every run)."""
+    state: dict = field(default_factory=lambda: asdict(StateConfig()))
+    """Scene-state sizes (StateConfig fields)."""
+    backend_kwargs: dict = field(default_factory=dict)
+    """Extra backend settings (e.g. flow_scale)."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """`auto` picks CUDA when available; asking for CUDA without one is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available here; use cpu or auto")
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"unknown device {name!r}; valid: auto, cpu, cuda")
+    return torch.device(name)
+
+
+@dataclass
+class Counters:
+    """Everything besides networks and buffer that a resumed run must continue from."""
+
+    step: int = 0
+    episodes: int = 0
+    best_success: float = -1.0
+    best_step: int = -1
+    wall_s: float = 0.0
+    outcomes: list[str] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
+
+
+class Trainer:
+    """Runs Algorithm 1 for one `TrainConfig` + `AgentConfig` into a run folder."""
+
+    def __init__(self, cfg: TrainConfig, agent_cfg: AgentConfig, out: Path,
+                 resume: bool = False, progress: bool = True) -> None:
+        self.cfg, self.agent_cfg, self.out = cfg, agent_cfg, Path(out)
+        self.progress = progress
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        self.device = resolve_device(cfg.device)
+        self.env = ScenarioEnv(cfg.scenario, split="train", backend=cfg.backend,
+                               frame_skip=cfg.frame_skip, state=cfg.state, backend_kwargs=cfg.backend_kwargs)
+        self.agent: SceneRepAgent = make_agent(cfg.agent, self.env.observation_space, agent_cfg,
+                                               self.device, seed=cfg.seed)
+        self.buffer = ReplayBuffer(self.env.observation_space, agent_cfg.buffer_size,
+                                   future_horizon=agent_cfg.slt_horizon, device=self.device, seed=cfg.seed + 2)
+        self.rng = np.random.default_rng(cfg.seed + 3)  # warm-up actions
+        self.counters = Counters()
+        self.ckpt_dir = self.out / "checkpoints"
+        has_last = (self.ckpt_dir / "last").exists() or (self.ckpt_dir / "last.old").exists()
+        if resume and has_last:
+            self._load_last()
+        elif resume:
+            raise ValueError(f"--resume: no checkpoint in {self.ckpt_dir}; start without --resume")
+        elif has_last:
+            raise ValueError(f"{self.out} already holds a run; pass --resume to continue it, or choose another --out")
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._write_config()
+
+    # ----------------------------------------------------------------- set-up
+    def full_config(self) -> dict[str, Any]:
+        return {
+            "train": asdict(self.cfg),
+            "agent": self.agent_cfg.to_dict(),
+            "env": self.env.config(),
+            "device": str(self.device),
+            "scenerep_version": scenerep.__version__,
+            "git_commit": git_commit(),
+            "torch_version": torch.__version__,
+        }
+
+    def _write_config(self) -> None:
+        (self.out / "config.json").write_text(json.dumps(self.full_config(), indent=2) + "\n")
+
+    # ---------------------------------------------------------------- running
+    def train(self, stop_after_episodes: int | None = None) -> Counters:
+        """Train until `cfg.steps` agent steps (or, for tests, until a checkpoint after
+        `stop_after_episodes` episodes, as if the run were killed right after it)."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        cfg, c = self.cfg, self.counters
+        writer = SummaryWriter(str(self.out / "tensorboard"), purge_step=c.step or None)
+        progress_path = self.out / "progress.csv"
+        new_file = not progress_path.exists() or c.step == 0
+        if new_file:
+            with open(progress_path, "w", newline="") as f:
+                csv.writer(f).writerow(PROGRESS_FIELDS)
+        bar = None
+        if self.progress and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps, initial=c.step, unit="step", dynamic_ncols=True,
+                       mininterval=1.0, desc=f"{cfg.agent} {cfg.scenario}")
+        pool = ThreadPoolExecutor(1) if cfg.overlap else None
+        losses: dict[str, float] = {}
+        t_last, step_last = time.perf_counter(), c.step
+        t_start = time.perf_counter() - c.wall_s
+        try:
+            while c.step < cfg.steps:
+                obs, info = self.env.reset(seed=cfg.seed * EPISODES_PER_SEED + c.episodes)
+                ep_return, outcome = 0.0, None
+                while c.step < cfg.steps:
+                    action = self._action(obs)
+                    update_now = c.step >= self.agent_cfg.warmup_steps and len(self.buffer) >= self.agent_cfg.batch_size
+                    if pool is not None and update_now:
+                        fut = pool.submit(self.env.step, action)
+                        losses = self._update(c.step)
+                        next_obs, r, term, trunc, info = fut.result()
+                    else:
+                        next_obs, r, term, trunc, info = self.env.step(action)
+                        if update_now:
+                            losses = self._update(c.step)
+                    self.buffer.add(obs, action, r, next_obs, term, trunc)
+                    obs = next_obs
+                    ep_return += r
+                    c.step += 1
+                    if bar is not None:
+                        bar.update(1)
+                    if c.step % cfg.log_every == 0:
+                        now = time.perf_counter()
+                        sps = (c.step - step_last) / max(now - t_last, 1e-9)
+                        t_last, step_last = now, c.step
+                        c.wall_s = now - t_start
+                        self._log(progress_path, writer, losses, sps)
+                        status = dict(sps=f"{sps:.1f}", succ=f"{self._rates()['success_rate']:.2f}",
+                                      alpha=f"{losses.get('alpha', self.agent.alpha):.3f}")
+                        if bar is not None:
+                            bar.set_postfix(status)
+                        elif self.progress:  # not a terminal: one plain line per log row
+                            print(f"step {c.step}/{cfg.steps} episodes {c.episodes} "
+                                  + " ".join(f"{k} {v}" for k, v in status.items()), flush=True)
+                    if term or trunc:
+                        outcome = info["outcome"]
+                        break
+                if outcome is None:  # step budget reached mid-episode: abandon it
+                    c.episodes += 1  # (its index is used up, so a longer resumed run starts afresh)
+                    break
+                c.outcomes.append(outcome)
+                c.returns.append(ep_return)
+                c.episodes += 1
+                writer.add_scalar("episode/return", ep_return, c.step)
+                self._maybe_save_best()
+                if c.episodes % cfg.checkpoint_every == 0 or c.episodes == stop_after_episodes:
+                    c.wall_s = time.perf_counter() - t_start
+                    self._save_last()
+                    if c.episodes == stop_after_episodes:
+                        return c
+            c.wall_s = time.perf_counter() - t_start
+            self._save_last()
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True)
+            if bar is not None:
+                bar.close()
+            writer.close()
+        return c
+
+    def _action(self, obs) -> np.ndarray:
+        if self.counters.step < self.agent_cfg.warmup_steps:
+            return self.rng.uniform(-1.0, 1.0, 2).astype(np.float32)
+        return self.agent.act(obs, deterministic=False)
+
+    def _update(self, step: int) -> dict[str, float]:
+        try:
+            return self.agent.update(self.buffer.sample(self.agent_cfg.batch_size))
+        except NonFiniteLossError as exc:
+            raise RuntimeError(
+                f"training diverged at agent step {step}: {exc} (run: {self.out}); "
+                f"resume from the last checkpoint with a lower --lr"
+            ) from exc
+
+    # ---------------------------------------------------------------- logging
+    def _rates(self) -> dict[str, float]:
+        recent = self.counters.outcomes[-WINDOW:]
+        n = max(len(recent), 1)
+        return {
+            "success_rate": sum(o == "success" for o in recent) / n,
+            "collision_rate": sum(o == "collision" for o in recent) / n,
+            "stagnation_rate": sum(o == "timeout" for o in recent) / n,
+            "off_route_rate": sum(o == "off_route" for o in recent) / n,
+        }
+
+    def _log(self, path: Path, writer, losses: dict[str, float], sps: float) -> None:
+        c = self.counters
+        rates = self._rates()
+        row = {"step": c.step, "episodes": c.episodes, **rates,
+               **{k: losses.get(k, math.nan) for k in LOSS_KEYS}, "steps_per_s": sps, "wall_s": c.wall_s}
+        if math.isnan(row["alpha"]):
+            row["alpha"] = self.agent.alpha
+        with open(path, "a", newline="") as f:
+            csv.writer(f).writerow([row[k] for k in PROGRESS_FIELDS])
+        for k, v in row.items():
+            if k not in ("step",) and not (isinstance(v, float) and math.isnan(v)):
+                writer.add_scalar(f"train/{k}", v, c.step)
+
+    # ------------------------------------------------------------ checkpoints
+    def _maybe_save_best(self) -> None:
+        """`best` = highest success rate over the last 20 training episodes (the paper
+        selects its test policy so); ties go to the later policy, which trained longer."""
+        c = self.counters
+        if len(c.outcomes) < WINDOW:
+            return
+        rate = self._rates()["success_rate"]
+        if rate >= c.best_success and rate > 0:
+            c.best_success, c.best_step = rate, c.step
+            self._write_dir("best", with_replay=False)
+
+    def _save_last(self) -> None:
+        self._write_dir("last", with_replay=True)
+
+    def _write_dir(self, name: str, with_replay: bool) -> None:
+        """Write a checkpoint folder completely, then swap it in (never a half-written one)."""
+        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+        final, new, old = self.ckpt_dir / name, self.ckpt_dir / f"{name}.new", self.ckpt_dir / f"{name}.old"
+        shutil.rmtree(new, ignore_errors=True)
+        new.mkdir()
+        state = {
+            "agent": self.agent.state_dict(),
+            "rng": {"bit_generator": json.dumps(self.rng.bit_generator.state)},
+        }
+        meta = {"counters": asdict(self.counters), "kind": name}
+        save_checkpoint(new / "agent.pt", state, config=self.full_config(), meta=meta)
+        if with_replay:
+            self.buffer.save(new / "replay")
+        if final.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(final, old)
+        os.replace(new, final)
+        shutil.rmtree(old, ignore_errors=True)
+
+    def _load_last(self) -> None:
+        d = self.ckpt_dir / "last"
+        if not d.exists():
+            d = self.ckpt_dir / "last.old"  # killed between the two renames
+        ck = load_checkpoint(d / "agent.pt", map_location=self.device, restore_rng=True)
+        self.agent.load_state_dict(ck.state["agent"])
+        self.rng.bit_generator.state = json.loads(ck.state["rng"]["bit_generator"])
+        self.buffer = ReplayBuffer.load(d / "replay", device=self.device)
+        self.counters = Counters(**ck.meta["counters"])
+
+
+def load_agent(run: Path, which: str = "best", device: str = "auto") -> tuple[SceneRepAgent, dict]:
+    """The agent of a run folder's `best` (or `last`) checkpoint, and the run's config."""
+    run = Path(run)
+    cfg_path = run / "config.json"
+    if not cfg_path.exists():
+        raise ValueError(f"{run} is not a training run (no config.json)")
+    config = json.loads(cfg_path.read_text())
+    d = run / "checkpoints" / which
+    if not (d / "agent.pt").exists():
+        if which == "best" and (run / "checkpoints" / "last" / "agent.pt").exists():
+            d = run / "checkpoints" / "last"  # no 20-episode window with a success yet
+        else:
+            raise ValueError(f"{run}: no '{which}' checkpoint (expected {d / 'agent.pt'})")
+    dev = resolve_device(device)
+    ck = load_checkpoint(d / "agent.pt", map_location=dev)
+    agent_cfg = AgentConfig.from_dict(config["agent"])
+    env_state = StateConfig(**config["env"]["state"])
+    agent = make_agent(config["train"]["agent"], env_state, agent_cfg, dev, seed=config["train"]["seed"])
+    agent.load_state_dict(ck.state["agent"])
+    config["checkpoint"] = {"which": d.name, **{k: ck.meta["counters"][k] for k in ("step", "episodes", "best_success")}}
+    return agent, config
