@@ -32,21 +32,24 @@ class Lane:
     left: str | None = None
     right: str | None = None
     width: float = 3.2
+    arclength_P: np.ndarray = field(init=False, repr=False, compare=False)
+    """Arclength of each centre-line sample from the lane's start (computed once)."""
+    length: float = field(init=False, repr=False, compare=False)
+    """Length of the centre line (computed once)."""
 
-    @property
-    def length(self) -> float:
-        d = np.diff(self.centerline_P2, axis=0)
-        return float(np.hypot(d[:, 0], d[:, 1]).sum())
-
-    @property
-    def arclength_P(self) -> np.ndarray:
-        d = np.diff(self.centerline_P2, axis=0)
-        return np.concatenate([[0.0], np.cumsum(np.hypot(d[:, 0], d[:, 1]))])
+    def __post_init__(self) -> None:
+        d = np.diff(np.asarray(self.centerline_P2, dtype=np.float64), axis=0)
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(d[:, 0], d[:, 1]))])
+        object.__setattr__(self, "arclength_P", arc)
+        object.__setattr__(self, "length", float(arc[-1]))
 
 
-@dataclass
+@dataclass(eq=False)
 class LaneGraph:
-    """Lanes by id, with successor (driving on) and left/right (changing lane) links."""
+    """Lanes by id, with successor (driving on) and left/right (changing lane) links.
+
+    Compared and hashed by identity (`eq=False`), so caches may key on a graph.
+    """
 
     lanes: dict[str, Lane]
     spacing: float = 1.0
@@ -54,6 +57,7 @@ class LaneGraph:
     _point_lane_Q: np.ndarray = field(init=False, repr=False)
     _point_index_Q: np.ndarray = field(init=False, repr=False)
     _lane_ids: list[str] = field(init=False, repr=False)
+    _heading_Q: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         for lane in self.lanes.values():
@@ -70,6 +74,7 @@ class LaneGraph:
         self._points_Q2 = np.concatenate(pts).astype(np.float64)
         self._point_lane_Q = np.concatenate(owner)
         self._point_index_Q = np.concatenate(idx)
+        self._heading_Q = np.concatenate([self.lanes[i].heading_P for i in self._lane_ids]).astype(np.float64)
 
     # ------------------------------------------------------------------ queries
     def nodes_within(self, xy: np.ndarray, radius: float) -> list[tuple[str, int]]:
@@ -88,8 +93,7 @@ class LaneGraph:
         """
         d_Q = np.hypot(*(self._points_Q2 - np.asarray(xy)[None]).T)
         if heading is not None:
-            lane_heading_Q = np.concatenate([self.lanes[i].heading_P for i in self._lane_ids])
-            bad = np.abs(wrap_to_pi(lane_heading_Q - heading)) > max_heading_error
+            bad = np.abs(wrap_to_pi(self._heading_Q - heading)) > max_heading_error
             d_Q = np.where(bad, np.inf, d_Q)
         q = int(np.argmin(d_Q))
         if not np.isfinite(d_Q[q]):

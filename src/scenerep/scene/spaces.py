@@ -30,7 +30,7 @@ class StateConfig:
     """N_k: candidate routes per vehicle."""
     route_points: int = 10
     """T_K: waypoints per candidate route."""
-    neighbour_radius: float = 50.0
+    neighbour_radius: float = 100.0
     """d_n: neighbours farther than this (m) are not observed."""
     route_search_radius: float = 5.0
     """d: lane-graph nodes within this distance (m) of a vehicle start a route search."""

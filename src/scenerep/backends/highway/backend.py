@@ -166,7 +166,8 @@ class HighwayBackend:
     def reset(self, seed: int) -> None:
         rng = np.random.default_rng(seed)
         self.rng = rng
-        self.road = JunctionRoad(self.layout.network, np.random.RandomState(seed % (2**32)), rng)
+        self.road = JunctionRoad(self.layout.network, np.random.RandomState(seed % (2**32)), rng,
+                                 self.layout.junction_roads)
         self.driver_types = DriverParams.sample_types(self.drivers, rng)
         self._arrival = [rng.exponential(3600.0 / f.rate) if f.rate > 0 else np.inf for f in self.layout.flows]
         self._ids: dict[int, int] = {}

@@ -42,6 +42,8 @@ class Layout:
     speed_limit: float
     static_vehicles: list[tuple[LaneIndex, float, float]] = field(default_factory=list)
     """(lane, s, speed) of scripted slow vehicles (the overtake task)."""
+    junction_roads: frozenset[tuple[str, str]] = frozenset()
+    """Connector roads through junctions: a minor-road vehicle moving on one is committed."""
 
 
 def _straight(net, a, b, start, end, lines, priority=0, speed=13.9):
@@ -94,7 +96,8 @@ def left_turn(rate: float) -> Layout:
         Flow(("s_in", "js", 0), ("s_in", "js", "je", "e_out"), rate),
     ]
     return Layout(net, flows, ("s_in", "js", 1), (10.0, 30.0), "w_out",
-                  [("jw2", "w_out", 0)], target_s=20.0, speed_limit=13.9)
+                  [("jw2", "w_out", 0)], target_s=20.0, speed_limit=13.9,
+                  junction_roads=frozenset({("js", "jw2"), ("js", "je")}))
 
 
 def double_merge(rate: float) -> Layout:
@@ -191,7 +194,8 @@ def roundabout(rate: float, exit_arm: str) -> Layout:
     flows.append(Flow(("e_north", "x_west", 1), ("e_north", "x_west", "e_west", "x_south", "g_south", "o_south"),
                       rate * 50.0 / 80.0))
     return Layout(net, flows, ("i_east", "f_east", 0), (2.0, 18.0), f"o_{exit_arm}",
-                  [(f"g_{exit_arm}", f"o_{exit_arm}", 0)], target_s=5.0, speed_limit=sp_ring)
+                  [(f"g_{exit_arm}", f"o_{exit_arm}", 0)], target_s=5.0, speed_limit=sp_ring,
+                  junction_roads=frozenset((f"f_{arm}", f"e_{arm}") for arm in ORDER))
 
 
 def overtake(rate: float) -> Layout:

@@ -13,8 +13,10 @@ here (`DriverParams.sample`):
 |                                            | waits grows impatient and accepts tighter gaps         |
 | lcCooperative ~ U[0, 1]                    | MOBIL politeness p                                    |
 | jmIgnoreFoeProb ~ U[0, 1]                  | at a junction conflict, the vehicle that should yield  |
-|                                            | ignores that foe with this probability (drawn once per |
-|                                            | pair), the ego included: traffic that does not yield   |
+|                                            | (the minor-road one; the priority-road one if the other |
+|                                            | is already moving through the junction) ignores that   |
+|                                            | foe with this probability (drawn once per pair), the   |
+|                                            | ego included: traffic that does not yield              |
 | jmImpatience (impatience) ~ U[0, 1]        | shorter conflict look-ahead: 3 s * (1 - 0.6 impatience) |
 
 Four driver types per episode, a quarter of the traffic each, each type's means drawn
@@ -213,10 +215,13 @@ class JunctionRoad(Road):
 
     REGULATION_PERIOD = 5  # simulation steps (0.5 s at 10 Hz)
     TIMES = np.arange(0.25, 3.01, 0.25)
+    CONFLICT_RADIUS = 3.0  # m: below a lane width, so cars on parallel or opposite lanes never "conflict"
 
-    def __init__(self, network, np_random, rng: np.random.Generator):
+    def __init__(self, network, np_random, rng: np.random.Generator,
+                 junction_roads: frozenset[tuple[str, str]] = frozenset()):
         super().__init__(network=network, vehicles=[], np_random=np_random, record_history=False)
         self.rng = rng
+        self.junction_roads = junction_roads
         self.ego = None
         self.steps = 0
         self._ignores: dict[tuple[int, int], bool] = {}
@@ -261,15 +266,23 @@ class JunctionRoad(Road):
             return
         d_PT = np.linalg.norm(fut_NT2[ii] - fut_NT2[jj], axis=-1)
         hor_P = np.minimum(horizon_N[ii], horizon_N[jj])
-        hit_P = ((d_PT < 4.0) & (t_T[None] <= hor_P[:, None])).any(axis=1)
+        hit_P = ((d_PT < self.CONFLICT_RADIUS) & (t_T[None] <= hor_P[:, None])).any(axis=1)
         for i, j in zip(ii[hit_P], jj[hit_P]):
             a, b = vs[i], vs[j]
             if a.lane_index[:2] == b.lane_index[:2] or _same_lane_chain(a, b):
                 continue  # car following handles vehicles on the same road
             yielder, foe = self._who_yields(a, b)
+            if self._inside(yielder) and not self._inside(foe):
+                # SUMO's rule: a foe already moving through the junction is yielded to, even
+                # from the priority road -- unless the driver ignores that foe.
+                yielder, foe = foe, yielder
             if isinstance(yielder, TrafficVehicle) and not self._ignores_foe(yielder, foe):
                 yielder.is_yielding = True
                 yielder.target_speed = 0.0
+
+    def _inside(self, v) -> bool:
+        """A vehicle from a minor approach, moving on a junction connector: committed."""
+        return v.lane_index[:2] in self.junction_roads and v.lane.priority == 0 and v.speed > 1.0
 
     @staticmethod
     def _who_yields(a, b):
