@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from scenerep.agents.rule_based import CAREFUL, RDM, GapAcceptanceDriver, RuleBasedDriver
+from scenerep.agents.sac import PRESETS
 
 RULE_BASED = {"rdm": RDM, "careful": CAREFUL}
 #: Learned agents (trained with `scenerep train`, evaluated from a run folder).
-LEARNED = ("scenerep", "mst", "mst-no-ego-routes", "mst-no-routes", "slt-no-routes")
+LEARNED = tuple(PRESETS)
 AGENTS = (*RULE_BASED, *LEARNED)
 
 

@@ -1,0 +1,108 @@
+"""Training runs end to end: every preset, run-folder outputs, resume exactness, safety."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from scenerep.agents.registry import LEARNED
+from scenerep.cli import main
+from scenerep.training.checkpoint import CheckpointError
+from scenerep.training.config import AgentConfig
+from scenerep.training.trainer import TrainConfig, Trainer, load_agent
+
+TINY = dict(warmup_steps=40, batch_size=8, buffer_size=600)
+
+
+def _train(tmp_path, name="run", steps=120, agent="scenerep", **kw):
+    cfg = TrainConfig(agent=agent, scenario="overtake", steps=steps, seed=kw.pop("seed", 0), log_every=40,
+                      checkpoint_every=1, threads=1, **kw)
+    trainer = Trainer(cfg, AgentConfig(**TINY), tmp_path / name, progress=False)
+    return trainer, trainer.train()
+
+
+@pytest.mark.parametrize("preset", LEARNED)
+def test_every_preset_trains_and_writes_a_run(tmp_path, preset):
+    trainer, c = _train(tmp_path, agent=preset)
+    run = tmp_path / "run"
+    assert c.step == 120
+    config = json.loads((run / "config.json").read_text())
+    assert config["train"]["agent"] == preset and config["agent"]["warmup_steps"] == 40
+    rows = list(csv.DictReader(open(run / "progress.csv")))
+    assert [int(r["step"]) for r in rows] == [40, 80, 120]
+    assert np.isfinite(float(rows[-1]["loss_critic"]))  # updates really happened
+    assert (preset.startswith("slt") or preset == "scenerep") == np.isfinite(float(rows[-1]["loss_slt"]))
+    assert (run / "checkpoints" / "last" / "agent.pt").exists()
+    assert any((run / "tensorboard").iterdir())
+
+
+def test_resume_is_exact(tmp_path):
+    """A run killed right after a checkpoint and resumed ends with the parameters of an
+    uninterrupted run (one torch thread, CPU)."""
+    torch.set_num_threads(1)
+    _, full = _train(tmp_path, "full", steps=260)
+    cfg = TrainConfig(agent="scenerep", scenario="overtake", steps=260, seed=0, log_every=40,
+                      checkpoint_every=1, threads=1)
+    first = Trainer(cfg, AgentConfig(**TINY), tmp_path / "cut", progress=False)
+    c = first.train(stop_after_episodes=2)
+    assert c.episodes == 2 and 40 < c.step < 260  # killed mid-run, after learning started
+    del first
+    second = Trainer(cfg, AgentConfig(**TINY), tmp_path / "cut", resume=True, progress=False)
+    assert second.counters.step == c.step
+    resumed = second.train()
+    assert resumed.step == full.step == 260 and resumed.outcomes == full.outcomes
+    a, _ = load_agent(tmp_path / "full", "last", "cpu")
+    b, _ = load_agent(tmp_path / "cut", "last", "cpu")
+    for (name, p), q in zip(a.encoder.named_parameters(), b.encoder.parameters()):
+        assert torch.equal(p, q), name
+    for p, q in zip(a.actor.parameters(), b.actor.parameters()):
+        assert torch.equal(p, q)
+    assert torch.equal(a.log_alpha, b.log_alpha)
+
+
+def test_seeded_runs_are_identical_and_seeds_differ(tmp_path):
+    torch.set_num_threads(1)
+    _train(tmp_path, "a", steps=80)
+    _train(tmp_path, "b", steps=80)
+    _train(tmp_path, "c", steps=80, seed=1)
+    a, b, c = (load_agent(tmp_path / n, "last", "cpu")[0] for n in "abc")
+    pa, pb, pc = (torch.cat([p.flatten() for p in x.critic.parameters()]) for x in (a, b, c))
+    assert torch.equal(pa, pb) and not torch.equal(pa, pc)
+
+
+def test_existing_run_needs_resume_and_corrupt_checkpoint_is_refused(tmp_path):
+    _train(tmp_path, steps=60)
+    with pytest.raises(ValueError, match="--resume"):
+        _train(tmp_path, steps=60)
+    agent_pt = tmp_path / "run" / "checkpoints" / "last" / "agent.pt"
+    agent_pt.write_bytes(agent_pt.read_bytes()[:1000])  # truncated
+    with pytest.raises(CheckpointError):
+        load_agent(tmp_path / "run", "last", "cpu")
+
+
+def test_nan_loss_stops_the_run_naming_step_and_loss(tmp_path):
+    cfg = TrainConfig(agent="mst", scenario="overtake", steps=100, seed=0, checkpoint_every=1, threads=1)
+    trainer = Trainer(cfg, AgentConfig(**TINY), tmp_path / "nan", progress=False)
+    with torch.no_grad():
+        next(trainer.agent.critic.parameters()).fill_(float("nan"))
+    with pytest.raises(RuntimeError, match=r"agent step \d+.*loss_critic"):
+        trainer.train()
+
+
+def test_cli_train_evaluate_and_errors(tmp_path, capsys):
+    run = tmp_path / "cli"
+    assert main(["train", "--agent", "mst", "--scenario", "overtake", "--steps", "60", "--warmup-steps", "30",
+                 "--batch-size", "8", "--buffer-size", "300", "--out", str(run), "--log-every", "30"]) == 0
+    assert main(["evaluate", "--run", str(run), "--checkpoint", "last", "--episodes", "2", "--out",
+                 str(tmp_path / "ev")]) == 0
+    summary = json.loads((tmp_path / "ev" / "eval.json").read_text())
+    assert summary["agent"] == "mst" and summary["scenario"] == "overtake" and summary["episodes"] == 2
+    assert main(["train", "--agent", "mst", "--steps", "80", "--out", str(run), "--resume"]) == 0
+    assert json.loads((run / "config.json").read_text())["train"]["steps"] == 80
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--agent", "nosuch"])
+    assert "valid agents: rdm" in capsys.readouterr().err
