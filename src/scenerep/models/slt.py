@@ -1,0 +1,104 @@
+"""Sequential Latent Transformer (SLT), Section III-D, Eq. 12-14: the auxiliary task.
+
+Given the latents of an augmented window h_t..h_{t+T_f-1} = Phi(upsilon(s)) and the
+actions a_t..a_{t+T_f-1}, a causal Transformer decoder (the transition model T) predicts
+h'_{t+1}..h'_{t+T_f}. Both the prediction and the target latents of a second augmented
+view are projected by the MLP Theta; the prediction also by the linear predictor P:
+
+    z_hat = P(Theta(h'_hat)),   z = sg(Theta(Phi(upsilon'(s_{t+1..t+T_f})))),
+    L_glb = mean over valid (sample, step) of  -cos(z_hat, z)         (Eq. 14)
+
+Teacher forcing: token i of the decoder is [h_{t+i}, embed(a_{t+i})] built from the
+*encoded* latent of the real state s_{t+i}, not from the model's own previous prediction.
+Why: Eq. 13 conditions h'_{t+k} on h_{<t+k}, the encoder's latents, and Algorithm 1 computes
+h_hat' = T(h, a) with h = Phi(s); it is one parallel causal pass (not T_f sequential
+ones), it sends the similarity gradient into the encoder at every window state, and no
+prediction error compounds early in training. The SLT is auxiliary only (never rolled out
+open-loop), so training for open-loop rollouts would buy nothing.
+
+Other choices where the paper is silent: one pre-LayerNorm decoder block (causal
+self-attention + feed-forward, residuals) like the authors' single causal layer, with a
+learned step embedding (order inside the horizon; the MST itself has none); Theta is
+Linear-ReLU-Linear with hidden `projector_hidden` (authors: 2 x width); P is one Linear.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class TransitionModel(nn.Module):
+    """Causal Transformer decoder over tokens [h_{t+i}, embed(a_{t+i})] -> h'_{t+i+1}."""
+
+    def __init__(self, latent_dim: int, action_dim: int, horizon: int, heads: int = 2) -> None:
+        super().__init__()
+        self.horizon = horizon
+        self.action_embedding = nn.Sequential(nn.Linear(action_dim, latent_dim), nn.ReLU())
+        self.token = nn.Linear(2 * latent_dim, latent_dim)
+        self.step_embedding = nn.Parameter(torch.zeros(max(horizon, 1), latent_dim))
+        self.norm_attn = nn.LayerNorm(latent_dim)
+        self.attention = nn.MultiheadAttention(latent_dim, heads, batch_first=True)
+        self.norm_ff = nn.LayerNorm(latent_dim)
+        self.feed_forward = nn.Sequential(
+            nn.Linear(latent_dim, 2 * latent_dim), nn.ReLU(), nn.Linear(2 * latent_dim, latent_dim)
+        )
+        self.norm_out = nn.LayerNorm(latent_dim)
+        self.head = nn.Linear(latent_dim, latent_dim)
+        nn.init.normal_(self.step_embedding, std=0.02)
+
+    def forward(self, latents_BTD: Tensor, actions_BTA: Tensor) -> Tensor:
+        """Teacher-forced: out[:, i] = h'_{t+i+1} from tokens 0..i (causal mask)."""
+        T = latents_BTD.shape[1]
+        x_BTD = self.token(torch.cat((latents_BTD, self.action_embedding(actions_BTA)), -1))
+        x_BTD = x_BTD + self.step_embedding[:T]
+        causal_TT = torch.ones(T, T, dtype=torch.bool, device=x_BTD.device).triu(1)  # True = blocked
+        y = self.norm_attn(x_BTD)
+        x_BTD = x_BTD + self.attention(y, y, y, attn_mask=causal_TT, need_weights=False)[0]
+        x_BTD = x_BTD + self.feed_forward(self.norm_ff(x_BTD))
+        return self.head(self.norm_out(x_BTD))
+
+
+class SequentialLatentTransformer(nn.Module):
+    """Transition model T, projector Theta and predictor P, with the similarity loss."""
+
+    def __init__(
+        self,
+        latent_dim: int,
+        action_dim: int = 2,
+        horizon: int = 3,
+        heads: int = 2,
+        projector_hidden: int = 128,
+    ) -> None:
+        super().__init__()
+        if horizon < 1:
+            raise ValueError(f"SLT horizon must be >= 1, got {horizon}")
+        self.horizon = horizon
+        self.transition_model = TransitionModel(latent_dim, action_dim, horizon, heads)
+        self.projector = nn.Sequential(
+            nn.Linear(latent_dim, projector_hidden), nn.ReLU(), nn.Linear(projector_hidden, latent_dim)
+        )
+        self.predictor = nn.Linear(latent_dim, latent_dim)
+
+    def loss(
+        self,
+        latents_BTD: Tensor,
+        actions_BTA: Tensor,
+        target_latents_BTD: Tensor,
+        valid_BT: Tensor,
+    ) -> Tensor:
+        """L_glb (Eq. 14) averaged over valid horizon steps.
+
+        latents_BTD: h_t..h_{t+T_f-1} of view 1 (with gradient, into the encoder);
+        actions_BTA: a_t..a_{t+T_f-1}; target_latents_BTD: h_{t+1}..h_{t+T_f} of view 2
+        (gradient stopped here); valid_BT: whether s_{t+1+i} is inside the episode.
+        Steps past the episode end are masked out; an all-masked batch gives 0.
+        """
+        predicted_BTD = self.transition_model(latents_BTD, actions_BTA)  # h_hat'_{t+1..t+T_f}
+        z_hat_BTD = self.predictor(self.projector(predicted_BTD))  # z_hat = P(Theta(h_hat'))
+        with torch.no_grad():
+            z_BTD = self.projector(target_latents_BTD.detach())  # z = sg(Theta(h'))
+        neg_cos_BT = -F.cosine_similarity(z_hat_BTD, z_BTD, dim=-1)
+        valid = valid_BT.to(neg_cos_BT.dtype)
+        return (neg_cos_BT * valid).sum() / valid.sum().clamp_min(1.0)

@@ -1,0 +1,97 @@
+"""Typed configuration of the learner, with the paper's Table II values as defaults.
+
+Field names match the CLI flags (`--lr` -> `lr`, `--batch-size` -> `batch_size`, ...).
+Where the paper is silent the default says where it comes from (authors' code or ours).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass
+class AgentConfig:
+    """SAC with the Scene-Rep Transformer: encoder, heads, SLT and optimisation settings."""
+
+    # --- MST encoder (Section III-B) ---
+    width: int = 64
+    """Token / latent width d of the MST (authors used 128; 64 is our speed default)."""
+    heads: int = 2
+    """Attention heads in every MST level and in the SLT transition model."""
+    type_embedding_dim: int = 16
+    """Width of the learned ego/neighbour type embedding concatenated to route tokens."""
+    pos_scale: float = 20.0
+    """Positions (m) are divided by this inside the MST."""
+    speed_scale: float = 10.0
+    """Velocities (m/s) are divided by this inside the MST (Table II V_max = 10 m/s)."""
+    # --- SAC heads (Section III-C) ---
+    critic_hidden: tuple[int, ...] = (128, 32)
+    """Hidden sizes of each Q head after [latent, action embedding] (authors: 128, 32)."""
+    actor_hidden: tuple[int, ...] = (128, 32)
+    """Hidden sizes of the actor MLP on the latent (authors: 128, 32)."""
+    log_std_min: float = -20.0
+    """Lower clip of the actor's log standard deviation."""
+    log_std_max: float = 2.0
+    """Upper clip of the actor's log standard deviation."""
+    # --- SAC optimisation (Algorithm 1, Table II) ---
+    lr: float = 1e-4
+    """Adam learning rate of every optimiser (critic, actor, alpha, SLT)."""
+    gamma: float = 0.99
+    """Discount rate gamma."""
+    tau: float = 0.005
+    """Polyak averaging weight lambda for the target encoder and target Q heads."""
+    init_alpha: float = 1.0
+    """Initial entropy temperature alpha_0."""
+    target_entropy: float = -2.0
+    """Target policy entropy for the alpha auto-tune (-|A|)."""
+    grad_clip: float = 5.0
+    """Gradient-norm clip applied per optimiser (authors' value)."""
+    # --- SLT (Section III-D) ---
+    slt_horizon: int = 3
+    """T_G = T_f: future steps predicted by the sequential latent transformer."""
+    slt_projector_hidden: int = 128
+    """Hidden width of the projector MLP Theta (authors: 2 x width)."""
+    augment: bool = True
+    """Apply upsilon to the critic's states too (Algorithm 1 augments s_t..s_{t+T_f} first)."""
+    augment_max_angle: float = math.pi / 2
+    """Random rotation upsilon about the ego is uniform in [-this, +this] radians."""
+    # --- replay and schedule (Table II) ---
+    batch_size: int = 32
+    """Minibatch size N_B of every update."""
+    buffer_size: int = 20_000
+    """Replay capacity N_buffer, in stored observations."""
+    warmup_steps: int = 5_000
+    """N_init: uniformly random actions before learning starts."""
+    # --- speed ---
+    bf16_autocast: bool = False
+    """Run encoder and heads under CPU bfloat16 autocast (AMX); losses stay float32."""
+
+    def __post_init__(self) -> None:
+        if self.width % self.heads != 0:
+            raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
+        if self.slt_horizon < 0:
+            raise ValueError(f"slt_horizon must be >= 0, got {self.slt_horizon}")
+        for name in ("batch_size", "buffer_size", "width", "heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.critic_hidden = tuple(self.critic_hidden)
+        self.actor_hidden = tuple(self.actor_hidden)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict (tuples become lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> AgentConfig:
+        """Inverse of `to_dict`; unknown keys raise so a stale config is noticed."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown AgentConfig fields: {sorted(unknown)}")
+        return cls(**data)
+
+
+__all__ = ["AgentConfig"]

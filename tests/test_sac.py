@@ -1,0 +1,190 @@
+"""SceneRepAgent: gradient routing per loss, Polyak, determinism, save/load, NaN guard."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from scenerep.agents.sac import PRESETS, NonFiniteLossError, make_agent
+from scenerep.bench.learner import bench_learner, fill_replay, random_scene
+from scenerep.scene.spaces import StateConfig, observation_space
+from scenerep.training.config import AgentConfig
+from scenerep.training.replay import ReplayBatch, ReplayBuffer
+
+CFG = StateConfig(n_neighbours=2, history_steps=4, num_routes=2, route_points=4)
+AGENT_CFG = AgentConfig(
+    width=16,
+    heads=2,
+    type_embedding_dim=4,
+    critic_hidden=(32, 16),
+    actor_hidden=(32, 16),
+    slt_projector_hidden=32,
+    batch_size=8,
+)
+
+
+@pytest.fixture(scope="module")
+def batches() -> list[ReplayBatch]:
+    buf = ReplayBuffer(CFG, capacity=300, future_horizon=AGENT_CFG.slt_horizon, seed=0)
+    fill_replay(buf, np.random.default_rng(0), 200, mean_episode_length=15, state_cfg=CFG)
+    return [buf.sample(8) for _ in range(4)]
+
+
+def agent(preset: str = "scenerep", seed: int = 0, **cfg):
+    config = AgentConfig(**{**AGENT_CFG.to_dict(), **cfg})
+    return make_agent(preset, CFG, config, seed=seed)
+
+
+def snapshot(module: torch.nn.Module | None) -> dict[str, torch.Tensor]:
+    return {} if module is None else {n: p.detach().clone() for n, p in module.named_parameters()}
+
+
+def moved(before: dict[str, torch.Tensor], module: torch.nn.Module | None) -> bool:
+    after = snapshot(module)
+    return any(not torch.equal(before[n], after[n]) for n in before)
+
+
+def grads_reach(loss: torch.Tensor, module: torch.nn.Module) -> bool:
+    params = [p for p in module.parameters() if p.requires_grad]
+    grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+    return any(g is not None and torch.count_nonzero(g) > 0 for g in grads)
+
+
+def test_gradient_flow_of_each_loss(batches):
+    ag = agent()
+    losses = ag.compute_losses(batches[0])
+    # Critic loss: encoder and Q heads, never the actor (a' is sampled under no_grad).
+    assert grads_reach(losses.critic, ag.encoder) and grads_reach(losses.critic, ag.critic)
+    assert not grads_reach(losses.critic, ag.actor) and not grads_reach(losses.critic, ag.slt)
+    # Actor loss: actor only -- the latent is detached, so never the encoder.
+    assert grads_reach(losses.actor, ag.actor)
+    assert not grads_reach(losses.actor, ag.encoder) and not grads_reach(losses.actor, ag.slt)
+    # SLT loss: encoder, transition model, projector, predictor; never Q heads or actor.
+    assert grads_reach(losses.slt, ag.encoder)
+    for part in (ag.slt.transition_model, ag.slt.projector, ag.slt.predictor):
+        assert grads_reach(losses.slt, part)
+    assert not grads_reach(losses.slt, ag.critic) and not grads_reach(losses.slt, ag.actor)
+    # Alpha loss: log alpha only.
+    g = torch.autograd.grad(losses.alpha, [ag.log_alpha], retain_graph=True)[0]
+    assert g != 0
+    assert not grads_reach(losses.alpha, ag.actor)
+
+
+@pytest.mark.parametrize(
+    "only, expect_moved, expect_still",
+    [
+        ("actor", {"actor"}, {"encoder", "critic", "slt"}),
+        ("slt", {"encoder", "slt"}, {"critic", "actor"}),
+        ("critic", {"encoder", "critic"}, {"actor", "slt"}),
+    ],
+)
+def test_each_optimiser_moves_only_its_parameters(batches, only, expect_moved, expect_still):
+    ag = agent()
+    for name, opt in ag.optimizers().items():
+        if name != only:
+            for group in opt.param_groups:
+                group["lr"] = 0.0
+    mods = {"encoder": ag.encoder, "critic": ag.critic, "actor": ag.actor, "slt": ag.slt}
+    before = {n: snapshot(m) for n, m in mods.items()}
+    ag.update(batches[0])
+    for n in expect_moved:
+        assert moved(before[n], mods[n]), n
+    for n in expect_still:
+        assert not moved(before[n], mods[n]), n
+
+
+@pytest.mark.parametrize("preset", ["mst", "scenerep"])
+def test_targets_follow_polyak_exactly(batches, preset):
+    ag = agent(preset)
+    if ag.slt_optimizer is not None:  # the SLT step moves the encoder after the Polyak update
+        for group in ag.slt_optimizer.param_groups:
+            group["lr"] = 0.0
+    tau = ag.config.tau
+    t_enc, t_q = snapshot(ag.target_encoder), snapshot(ag.target_critic)
+    # Targets start as copies of the online networks.
+    assert all(torch.equal(t_enc[n], p) for n, p in ag.encoder.named_parameters())
+    ag.update(batches[0])
+    ag.update(batches[1])  # second step: online and target differ now
+    t_enc, t_q = snapshot(ag.target_encoder), snapshot(ag.target_critic)
+    ag.update(batches[2])
+    for before, online, target in ((t_enc, ag.encoder, ag.target_encoder), (t_q, ag.critic, ag.target_critic)):
+        for n, p in online.named_parameters():
+            expected = torch.add(before[n] * (1.0 - tau), p.detach(), alpha=tau)
+            assert torch.equal(dict(target.named_parameters())[n], expected), n
+    assert not any(p.requires_grad for p in ag.target_encoder.parameters())
+
+
+def test_seeded_determinism(batches):
+    a, b = agent(seed=3), agent(seed=3)
+    for batch in batches[:2]:
+        assert a.update(batch) == b.update(batch)
+    for (n, p), (_, q) in zip(a.encoder.named_parameters(), b.encoder.named_parameters()):
+        assert torch.equal(p, q), n
+    obs = random_scene(np.random.default_rng(1), CFG)
+    assert np.array_equal(a.act(obs), b.act(obs))
+    c = agent(seed=4)
+    assert not np.array_equal(a.act(obs, deterministic=True), c.act(obs, deterministic=True))
+
+
+def test_state_dict_roundtrip_gives_identical_actions(batches):
+    a = agent(seed=0)
+    for batch in batches[:2]:
+        a.update(batch)
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = agent(seed=99)
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    obs = random_scene(np.random.default_rng(2), CFG, (3,))
+    assert np.array_equal(a.act(obs, deterministic=True), b.act(obs, deterministic=True))
+    assert np.array_equal(a.act(obs), b.act(obs))  # generator restored too
+    assert a.update(batches[2]) == b.update(batches[2])  # optimiser states restored
+    assert b.num_updates == 3 and b.alpha == a.alpha
+    with pytest.raises(ValueError, match="preset"):
+        agent("mst").load_state_dict(a.state_dict())
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_presets_update_and_act(batches, preset):
+    ag = make_agent(preset, observation_space(CFG), AGENT_CFG, seed=0)
+    out = ag.update(batches[0])
+    for key in ("loss_critic", "loss_actor", "loss_alpha", "alpha", "entropy", "q_mean"):
+        assert key in out and np.isfinite(out[key])
+    assert ("loss_slt" in out) == PRESETS[preset]["use_slt"]  # absent, not zero, without an SLT
+    assert np.isfinite(out.get("loss_slt", 0.0))
+    a = ag.act(random_scene(np.random.default_rng(0), CFG))
+    assert a.shape == (2,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+
+
+def test_alpha_starts_at_one_and_moves(batches):
+    ag = agent()
+    assert ag.alpha == 1.0
+    out = ag.update(batches[0])
+    assert out["alpha"] == 1.0 and ag.alpha != 1.0
+
+
+def test_non_finite_loss_is_named(batches):
+    ag = agent()
+    bad = batches[0]._replace(reward=torch.full_like(batches[0].reward, float("nan")))
+    before = snapshot(ag.encoder)
+    with pytest.raises(NonFiniteLossError, match="loss_critic") as err:
+        ag.update(bad)
+    assert err.value.loss_name == "loss_critic"
+    assert not moved(before, ag.encoder)  # nothing was stepped
+
+
+def test_bf16_autocast_update(batches):
+    ag = agent(bf16_autocast=True)
+    out = ag.update(batches[0])
+    assert all(np.isfinite(v) for v in out.values())
+
+
+def test_bench_learner_smoke(tmp_path):
+    cfg = AgentConfig(**{**AGENT_CFG.to_dict(), "buffer_size": 200})
+    res = bench_learner(tmp_path / "bench.json", iters=1, warmup=1, config=cfg, fill=100)
+    for key in ("full_update_ms", "mlp_sac_update_ms", "ratio", "replay_bytes_per_transition"):
+        assert res[key] > 0
+    assert (tmp_path / "bench.json").exists()
