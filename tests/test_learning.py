@@ -19,8 +19,9 @@ pytestmark = pytest.mark.slow
 
 EPISODES = 30  # test-split episodes for every policy
 MARGIN = 0.3  # success-rate margin over the random policy
-STEPS = 3000  # agent steps of training (warm-up included)
-LEARNER = dict(warmup_steps=500, lr=3e-4, init_alpha=0.1, buffer_size=STEPS)
+STEPS = 2500  # agent steps of training (warm-up included)
+FRAME_SKIP = 3  # decisions every 0.3 s, as the authors' code
+LEARNER = dict(warmup_steps=300, lr=3e-4, init_alpha=0.1, buffer_size=STEPS)
 
 
 class RandomPolicy:
@@ -36,16 +37,19 @@ class RandomPolicy:
 
 @pytest.fixture(scope="module")
 def random_success() -> float:
-    return evaluate(lambda env: RandomPolicy(), "overtake", "test", EPISODES, progress=False)["success_rate"]
+    return evaluate(lambda env: RandomPolicy(), "overtake", "test", EPISODES, progress=False,
+                    env_kwargs={"frame_skip": FRAME_SKIP})["success_rate"]
 
 
 def _trained_success(tmp_path, preset: str, lr: float) -> float:
     torch.manual_seed(0)
-    cfg = TrainConfig(agent=preset, scenario="overtake", steps=STEPS, seed=0, log_every=500, checkpoint_every=100)
+    cfg = TrainConfig(agent=preset, scenario="overtake", steps=STEPS, seed=0, log_every=500, checkpoint_every=100,
+                      frame_skip=FRAME_SKIP)
     trainer = Trainer(cfg, AgentConfig(**{**LEARNER, "lr": lr}), tmp_path / preset, progress=False)
     trainer.train()
     agent = trainer.agent
-    return evaluate(lambda env: RunPolicy(agent), "overtake", "test", EPISODES, progress=False)["success_rate"]
+    return evaluate(lambda env: RunPolicy(agent), "overtake", "test", EPISODES, progress=False,
+                    env_kwargs={"frame_skip": FRAME_SKIP})["success_rate"]
 
 
 @pytest.mark.parametrize("preset", LEARNED)

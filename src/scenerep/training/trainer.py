@@ -67,8 +67,9 @@ class TrainConfig:
     """Simulation steps (0.1 s) per agent decision."""
     device: str = "auto"
     """auto, cpu or cuda."""
-    threads: int = 0
-    """torch CPU threads (0: torch's default; 1 makes CPU runs bit-reproducible)."""
+    threads: int = 1
+    """torch CPU threads (0: torch's default). 1 leaves the other core to the simulator
+    thread, is fastest for these small kernels on two cores, and is bit-reproducible."""
     overlap: bool = True
     """Step the simulator in a worker thread while the learner updates."""
     log_every: int = 200
