@@ -111,10 +111,17 @@ def save_checkpoint(
         "state": dict(state),
         "rng": capture_rng_state() if include_rng else None,
     }
+    atomic_write(path, lambda f: torch.save(payload, f))
+    return path
+
+
+def atomic_write(path: Path, write) -> None:
+    """Write via a temp file in the same directory, fsync, then os.replace: a crash never
+    leaves a half-written file under the real name."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -122,7 +129,6 @@ def save_checkpoint(
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    return path
 
 
 def load_checkpoint(

@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import tempfile
 import warnings
 import zipfile
 from collections.abc import Mapping
@@ -38,6 +37,7 @@ import torch
 from torch import Tensor
 
 from scenerep.scene.spaces import OBS_KEYS, StateConfig, observation_space
+from scenerep.training.checkpoint import atomic_write as _atomic_write
 
 FORMAT = "scenerep-replay"
 FORMAT_VERSION = 1
@@ -333,18 +333,3 @@ class ReplayBuffer:
         buf._rows_written = meta["rows_written"]
         buf.rng.bit_generator.state = meta["rng_state"]
         return buf
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write via a temp file in the same directory, fsync, then os.replace."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
