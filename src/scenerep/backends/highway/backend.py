@@ -195,6 +195,17 @@ class HighwayBackend:
             pos = lane.position(s, 0.0)
             self.road.vehicles = [v for v in self.road.vehicles if np.linalg.norm(v.position - pos) > 8.0]
         speed = rng.uniform(3.0, 6.0)
+        # Traffic close behind on the start lane that could not stop for a slower ego
+        # (closing speed, 3 m/s^2, 8 m margin) is taken out: a crash at the first step is no test.
+        s_ego = lane.local_coordinates(pos)[0]
+        keep = []
+        for v in self.road.vehicles:
+            s_v, lat_v = lane.local_coordinates(v.position)
+            behind = abs(lat_v) < roads.W and -40.0 < s_v - s_ego < 0.0
+            if behind and s_ego - s_v < 8.0 + max(v.speed - speed, 0.0) ** 2 / 6.0 + v.speed:
+                continue
+            keep.append(v)
+        self.road.vehicles = keep
         ego = EgoVehicle(self.road, pos, lane.heading_at(s), speed, target_lane_index=lane_idx, target_speed=speed)
         ego.side_lanes, ego.successors = self._side, self._succ
         ego.lane_index, ego.lane = lane_idx, lane
@@ -221,10 +232,18 @@ class HighwayBackend:
             pos = lane.position(0.0, 0.0)
             if any(np.linalg.norm(v.position - pos) < 10.0 for v in self.road.vehicles):
                 continue  # entrance blocked: try again next step (the flow backs up)
+            # Nearest vehicle ahead on the entrance lane: enter no faster than allows stopping
+            # behind it at 4 m/s^2 (SUMO's departSpeed="max").
+            gap = np.inf
+            for v in self.road.vehicles:
+                s_v, lat_v = lane.local_coordinates(v.position)
+                if abs(lat_v) < roads.W / 2 and 0.0 <= s_v < gap:
+                    gap = s_v
+            v_safe = float(np.sqrt(2.0 * 4.0 * max(gap - 8.0, 0.0)))
             self._arrival[k] = self.time + self.rng.exponential(3600.0 / flow.rate)
             t = self.driver_types[int(self.rng.integers(len(self.driver_types)))]
             params = DriverParams.sample(t, self.drivers, self.rng)
-            speed = params.speed_factor * lane.speed_limit
+            speed = min(params.speed_factor * lane.speed_limit, v_safe)
             v = TrafficVehicle(self.road, pos, lane.heading_at(0.0), speed, target_lane_index=flow.lane)
             v.lane_index, v.lane = flow.lane, lane
             v.route = [flow.lane] + [(flow.route[i], flow.route[i + 1], None) for i in range(1, len(flow.route) - 1)]
@@ -307,7 +326,8 @@ class HighwayBackend:
 
         size = (600, 600)
         if self._surface is None:
-            pygame.init()
+            pygame.display.init()
+            pygame.font.init()
             self._surface = WorldSurface(size, 0, pygame.Surface(size))
             self._surface.scaling = 5.0
             self._surface.centering_position = [0.5, 0.5]
