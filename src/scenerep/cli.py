@@ -76,7 +76,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     else:
         from scenerep.bench.learner import bench_learner
 
-        result = bench_learner()
+        result = bench_learner(threads=args.threads)
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0
@@ -122,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario(s) for `bench env` (default: the paper's five)")
     b.add_argument("--backend", default="highway", choices=BACKENDS)
     b.add_argument("--steps", type=int, default=300, help="steps per scenario for `bench env`")
+    b.add_argument("--threads", type=int, default=1,
+                   help="torch threads for `bench learner` (1, as the trainer uses by default)")
     b.add_argument("--json", help="also write the numbers to this JSON file")
     b.set_defaults(func=cmd_bench)
 
