@@ -3,9 +3,11 @@
 `rdm` is the paper's baseline 4: the traffic's own behaviour model (IDM car following,
 MOBIL-style lane choice along the route, yielding to predicted conflicts over the traffic's
 3 s look-ahead) with deterministic settings and no imperfection. `careful` is our
-scripted gap-acceptance driver, used to show the scenarios are solvable: it predicts
-other vehicles along their candidate routes, accepts a gap only if its whole path through
-the conflict stays clear for longer, and does not stop inside a crossing once committed.
+scripted gap-acceptance driver, used to show the scenarios are solvable: it waits at the
+stop line before each conflict zone of its map path, predicts the observed vehicles along
+their lane-graph branches, goes only if its whole path through the zone stays clear (with
+more clearance for fast cars and for waiting cars that may pull away), and does not stop
+inside a crossing once committed.
 
 Both read only the observation (ego-centric, so they run unchanged on every backend) plus
 the lane graph and mission, which any driver with a map has.
@@ -33,7 +35,9 @@ class DriverSettings:
     max_acc: float = 3.0  # IDM a
     comfort_dec: float = 5.0  # IDM b
     conflict_horizon: float = 3.0  # s: look-ahead for junction conflicts
-    conflict_radius: float = 4.0  # m: two predicted positions closer than this conflict
+    conflict_radius: float = 3.0  # m: two predicted positions closer than this conflict
+    # (the traffic's own radius: below a lane width, so oncoming cars on the next lane never
+    # "conflict")
     predict_along_routes: bool = False  # False: constant velocity (traffic's model)
     commit: bool = False  # once moving through a conflict, keep going
     lane_gap_front: float = 8.0  # m: gap needed ahead in the target lane
@@ -222,103 +226,390 @@ class RuleBasedDriver:
         return direction
 
 
-class GapAcceptanceDriver(RuleBasedDriver):
-    """The `careful` driver: plans "go now" against every other vehicle's predicted path.
+def s_hit_free(driver, path_P2, s_P, speed, preds) -> bool:
+    """Whether "go" is clear now (entering a crossing commits only on a clear plan)."""
+    return driver._first_conflict(path_P2, s_P, speed, preds) is None
 
-    Its path is read from the map (lanes leading to the target, 60 m ahead). It goes if
-    accelerating along that path keeps clear of every predicted vehicle over the
-    look-ahead; else it stops short of the first place the plan would meet one. Once it
-    is inside a crossing it goes on (stopping there is what gets cars hit).
+
+class GapAcceptanceDriver(RuleBasedDriver):
+    """The `careful` driver: stop-line waiting and gap acceptance along its whole path.
+
+    It reads its map (the lane graph and mission) once: the lanes that lead to its target,
+    and, on every lane, the stretches where another lane crosses or merges (conflict
+    zones). Each step it locates every observed vehicle on the map and predicts it along
+    all its lane-graph branches (7 s, at 0.7x / 1x / 1.3x its speed), and plans "go":
+    accelerate along its own path. If that plan keeps clear of every prediction it goes;
+    else it stops before the conflict zone the plan would meet the vehicle in (its stop
+    line), and waits there for a gap; once it is inside a zone it goes on (stopping there
+    is what gets cars hit). Only vehicles whose predicted paths come onto ours count
+    (not oncoming cars on the next lane). A car part-way into our lane is a leader.
+    On a roundabout (lanes on a cycle of the lane graph) it has the right of way: no stop
+    lines there; it passes the arms' entries on the inner lane (cars joining from an arm
+    merge into the outer one) and moves out on the segment that ends at its exit; a car on
+    an entry that waits or brakes is yielding, one that keeps coming is followed where it
+    will be on our lane. Lane changes need a time gap to the vehicle behind in the target
+    lane (which may not brake for us until we are in its lane), shrinking near the end of
+    the lane; with no gap it slows, and stops before the end of the lane, to take the next
+    one. Other vehicles are only what the observation shows.
     """
 
-    PATH_LENGTH = 60.0
-    MARGIN = 4.0  # m: stop this far before a predicted conflict
+    PATH_LENGTH = 90.0
+    HORIZON = 7.0
+    ZONE_RADIUS = 2.8  # m: lane centre lines closer than this conflict (below a lane width)
+    SPEED_MULTS = (0.7, 1.0, 1.3)
+    STOP_BACK = 3.5  # m: the ego's centre stops this far before a conflict zone
+    APPROACH_SPEED = 2.0  # m/s: speed allowed at the stop line itself
+    PLAN_ACC = 2.0  # m/s^2: acceleration assumed by the "go" plan
+    SPEED_CLEARANCE = 0.25  # s: extra clearance per m/s of the other car (a time gap)
+    ON_PATH = 2.6  # m: a prediction this close to our path comes onto it
+
+    def __init__(self, lane_graph: LaneGraph, mission: Mission, settings: DriverSettings = RDM):
+        super().__init__(lane_graph, mission, settings)
+        self.target_lanes = set(mission.target_lanes)
+        self._pred = {k: set() for k in lane_graph.lanes}
+        for lane in lane_graph.lanes.values():
+            for nxt in lane.successors:
+                self._pred[nxt].add(lane.id)
+        self._zones = {k: self._zone_mask(k) for k in lane_graph.lanes}
+        self._branch_cache: dict[str, list[tuple[np.ndarray, np.ndarray, set]]] = {}
+        self._times = np.arange(DT_PRED, self.HORIZON + 1e-9, DT_PRED)
+        self._committed = False
+        self._ring = self._ring_lanes()
+        self._entries = {k for k, lane in lane_graph.lanes.items()
+                         if k not in self._ring and any(n in self._ring for n in lane.successors)}
+
+    def _ring_lanes(self) -> set:
+        """Lanes on a cycle of the lane graph: a roundabout's ring (map knowledge)."""
+        g = self.lane_graph.lanes
+        ring = set()
+        for start in g:
+            seen, stack = set(), list(g[start].successors)
+            while stack:
+                k = stack.pop()
+                if k == start:
+                    ring.add(start)
+                    break
+                if k in seen or len(seen) > 200:
+                    continue
+                seen.add(k)
+                stack.extend(g[k].successors)
+        return ring
+
+    # ------------------------------------------------------------ map set-up
+    @staticmethod
+    def _road(lane_id: str) -> str:
+        return lane_id.rsplit(":", 1)[0]
+
+    def _related(self, a: str, b: str) -> bool:
+        """Lanes that do not conflict: the same road, one road leading into the other, or
+        two branches of one road (a fork: car following handles them)."""
+        g, road = self.lane_graph.lanes, self._road
+        ra, rb = road(a), road(b)
+        if ra == rb:
+            return True
+        succ_a = {road(k) for k in g[a].successors}
+        succ_b = {road(k) for k in g[b].successors}
+        pred_a = {road(k) for k in self._pred[a]}
+        pred_b = {road(k) for k in self._pred[b]}
+        return rb in succ_a or ra in succ_b or bool(pred_a & pred_b)
+
+    def _zone_mask(self, lane_id: str) -> np.ndarray:
+        lane = self.lane_graph.lanes[lane_id]
+        pts = lane.centerline_P2
+        mask = np.zeros(len(pts), dtype=bool)
+        for other_id, other in self.lane_graph.lanes.items():
+            if self._related(lane_id, other_id):
+                continue
+            d = np.linalg.norm(pts[:, None] - other.centerline_P2[None], axis=-1).min(1)
+            mask |= d < self.ZONE_RADIUS
+        return mask
+
+    def _branches(self, lane_id: str) -> list[tuple[np.ndarray, np.ndarray, set]]:
+        """Paths along successors from the start of `lane_id` (points, arclength, lanes)."""
+        if lane_id in self._branch_cache:
+            return self._branch_cache[lane_id]
+        limit = self.HORIZON * 1.3 * 17.0 + 120.0
+        out = []
+
+        def walk(cur, pts, lanes, length):
+            lane = self.lane_graph.lanes[cur]
+            pts = pts + [lane.centerline_P2]
+            lanes = lanes | {cur}
+            length += lane.length
+            if length >= limit or not lane.successors or len(out) > 8:
+                p = np.concatenate(pts)
+                seg = np.hypot(*np.diff(p, axis=0).T)
+                out.append((p, np.concatenate([[0.0], np.cumsum(seg)]), lanes))
+                return
+            for nxt in lane.successors:
+                if nxt not in lanes:
+                    walk(nxt, pts, lanes, length)
+
+        walk(lane_id, [], set(), 0.0)
+        self._branch_cache[lane_id] = out
+        return out
+
+    # ---------------------------------------------------------------- policy
+    def reset(self) -> None:
+        self._committed = False
 
     def act(self, obs: dict[str, np.ndarray], info: dict) -> np.ndarray:
+        from scenerep.scene.state import from_ego_frame
+
         cfg = self.settings
         hist = obs[MOTION_HISTORY]
         valid = obs[MOTION_MASK][:, -1].astype(bool)
         speed = float(np.hypot(*hist[0, -1, 2:4]))
         others = [i for i in range(1, len(valid)) if valid[i]]
-        path_P2 = self._map_path(info)
-        if path_P2 is None:
-            path_P2 = self._own_path(obs, speed)
-        acc = self._idm(speed, cfg.desired_speed, *self._leader(obs, others, path_P2))
-        s_conflict = self._first_conflict(obs, others, path_P2, speed)
-        if s_conflict is not None and not self._inside_crossing(obs, others, path_P2, s_conflict):
-            room = s_conflict - self.MARGIN
-            v_stop = float(np.sqrt(2.0 * cfg.comfort_dec * 0.5 * max(room, 0.0)))
-            acc = min(acc, (v_stop - speed) / 0.6)
-        target = float(np.clip(speed + 0.6 * acc, 0.0, cfg.desired_speed))
-        return encode_action(target, self._lane_choice(obs, others, info))
+        pose = tuple(info["ego_pose"])
+        path = self._world_path(info)
+        if path is None:  # off the map: plain driving
+            return super().act(obs, info)
+        path_P2, s_P, zone_P, path_lanes = path
+        # Other vehicles in the world frame.
+        rel = hist[others, -1].astype(np.float64) if others else np.zeros((0, 5))
+        pos_N2, head_N = from_ego_frame(rel[:, :2], rel[:, 4], pose)
+        vel_N2, _ = from_ego_frame(rel[:, 2:4], None, (0.0, 0.0, pose[2]))
+        v_N = np.hypot(vel_N2[:, 0], vel_N2[:, 1]) if len(rel) else np.zeros(0)
 
-    def _map_path(self, info) -> np.ndarray | None:
-        """The ego's path along the map's lanes towards the target, in the ego frame."""
-        from scenerep.scene.state import to_ego_frame
+        v_past = self._past_speeds(hist, others)
+        on_ring = info.get("ego_lane") in self._ring
+        leader_gap, leader_v, preds, lanes_N = self._classify(pos_N2, head_N, vel_N2, v_N, path_P2, s_P, path_lanes,
+                                                              v_past, on_ring)
+        acc = self._idm(speed, cfg.desired_speed, leader_gap, leader_v)
 
+        here = (s_P > -1.5) & (s_P < 0.5)
+        in_zone = bool(zone_P[here].any())
+        ahead_zone = np.nonzero(zone_P & (s_P >= 0.5))[0]
+        s_zone = float(s_P[ahead_zone[0]]) if len(ahead_zone) else None
+        s_hit = self._first_conflict(path_P2, s_P, speed, preds)
+        if self._committed and not in_zone and (s_zone is None or s_zone > self.STOP_BACK + 1.0):
+            self._committed = False  # through the crossing
+        if not self._committed and s_hit is None:
+            at_line = in_zone or (s_zone is not None and s_zone - self.STOP_BACK < 1.5)
+            self._committed = at_line  # a clear plan at the stop line: go, and keep going
+        if on_ring:
+            self._committed = True  # right of way on the ring: no stop lines there
+            if s_hit is not None:
+                acc = min(acc, (float(np.sqrt(2.0 * 3.0 * max(s_hit - self.STOP_BACK - 0.6 * speed, 0.0))) - speed) / 0.6)
+        elif not self._committed:
+            v_limit = np.inf
+            if s_zone is not None and not in_zone:
+                # Approach the stop line slowly enough to stop there if the gap closes.
+                v_limit = self.APPROACH_SPEED + float(np.sqrt(2.0 * 2.0 * max(s_zone - self.STOP_BACK, 0.0)))
+            if s_hit is not None:
+                # Stop before the conflict zone the hit lies in (its stop line), or the hit.
+                z = np.nonzero(zone_P & (s_P >= 0.0) & (s_P <= s_hit + 1.0))[0]
+                s_stop = (float(s_P[z[0]]) if len(z) else s_hit) - self.STOP_BACK
+                if in_zone and speed > 3.0:
+                    s_stop = np.inf  # caught inside at speed: clear it rather than stop in it
+                room = s_stop - 0.6 * speed  # the speed controller lags ~0.6 s
+                v_limit = min(v_limit, float(np.sqrt(2.0 * 3.0 * max(room, 0.0))))
+            acc = min(acc, (v_limit - speed) / 0.6)
+
+        lane_change, v_cap = self._careful_lane_choice(info, pos_N2, vel_N2, v_N, lanes_N, speed, pose)
+        target = float(np.clip(speed + 0.6 * acc, 0.0, min(cfg.desired_speed, v_cap)))
+        return encode_action(target, lane_change)
+
+    # --------------------------------------------------------------- helpers
+    def _world_path(self, info):
+        """The ego's path towards its target along the map, with arclength (0 at the ego)
+        and conflict-zone flags; points behind the ego are kept (negative arclength)."""
         lane_id, s0 = info.get("ego_lane"), info.get("ego_lane_s")
         if lane_id is None or s0 is None:
             return None
-        pts, length = [], 0.0
-        cur, s_start = lane_id, s0
-        while cur is not None and length < self.PATH_LENGTH:
+        pts, zones, lanes = [], [], []
+        cur, offset, length = lane_id, 0.0, 0.0
+        while cur is not None and length < self.PATH_LENGTH + s0:
             lane = self.lane_graph.lanes[cur]
-            arc = lane.arclength_P
-            keep = arc >= s_start
-            seg = lane.centerline_P2[keep]
-            pts.append(seg)
-            length += arc[-1] - s_start
+            pts.append(lane.centerline_P2)
+            zones.append(self._zones[cur])
+            lanes.append(cur)
+            length += lane.length
             nxt = [k for k in lane.successors if k in self.direct_lanes] or [
                 k for k in lane.successors if k in self.viable_lanes]
-            cur, s_start = (nxt[0], 0.0) if nxt else (None, 0.0)
-        world = np.concatenate(pts) if pts else None
-        if world is None or len(world) < 2:
-            return None
-        local, _ = to_ego_frame(world, None, tuple(info["ego_pose"]))
-        return np.vstack([[0.0, 0.0], local])
+            cur = nxt[0] if nxt and nxt[0] not in lanes else None
+        p = np.concatenate(pts)
+        seg = np.hypot(*np.diff(p, axis=0).T)
+        s = np.concatenate([[0.0], np.cumsum(seg)]) - s0
+        return p, s, np.concatenate(zones), set(lanes)
 
-    def _go_plan(self, path_P2, speed, times_T) -> tuple[np.ndarray, np.ndarray]:
-        """Ego positions and arclengths if it accelerates along its path from now."""
-        cfg = self.settings
-        v = np.minimum(speed + cfg.max_acc * times_T, cfg.desired_speed)
-        d = np.cumsum(v * DT_PRED)
-        seg = np.hypot(*np.diff(path_P2, axis=0).T)
-        s = np.concatenate([[0.0], np.cumsum(seg)])
-        out = np.stack([np.interp(d, s, path_P2[:, 0]), np.interp(d, s, path_P2[:, 1])], 1)
-        beyond = d > s[-1]
-        if beyond.any():
-            u = (path_P2[-1] - path_P2[-2]) / max(seg[-1], 1e-6)
-            out[beyond] = path_P2[-1] + u * (d[beyond] - s[-1])[:, None]
-        return out, d
+    def _prefer_inner(self, lane_id) -> bool:
+        """An outer ring lane (one with a ring lane on its left) whose end is not our exit."""
+        if lane_id is None or lane_id not in self._ring:
+            return False
+        lane = self.lane_graph.lanes[lane_id]
+        if lane.left is None or lane.left not in self._ring:
+            return False
+        leads_out = any(n not in self._ring and n in self.viable_lanes for n in lane.successors)
+        return not leads_out
 
-    def _first_conflict(self, obs, others, path_P2, speed) -> float | None:
-        """Arclength along the path where going now would first meet another vehicle."""
-        cfg = self.settings
-        if not others:
+    def _entry_depth(self, lane_id: str) -> bool:
+        """Whether a lane leads onto the ring within two lanes (an arm's entry)."""
+        if lane_id in self._ring:
+            return False
+        if lane_id in self._entries:
+            return True
+        return any(n in self._entries for n in self.lane_graph.lanes[lane_id].successors)
+
+    def _merge_position(self, lane_id, s0, path_P2, s_P, path_lanes):
+        """Where on our path (arclength) a car on an entry would be if it drove on into
+        the ring: the merge point minus the distance it still has to go."""
+        g = self.lane_graph.lanes
+        remaining, cur = g[lane_id].length - s0, lane_id
+        for _ in range(3):
+            nxt = [n for n in g[cur].successors if n in path_lanes]
+            if nxt:
+                p0 = g[nxt[0]].centerline_P2[0]
+                j = int(np.argmin(np.linalg.norm(path_P2 - p0, axis=1)))
+                return float(s_P[j]) - remaining, remaining
+            succ = [n for n in g[cur].successors if n not in self._ring]
+            if not succ:
+                return None
+            cur = succ[0]
+            remaining += g[cur].length
+        return None
+
+    @staticmethod
+    def _past_speeds(hist, others) -> np.ndarray:
+        """Each observed vehicle's speed about 0.5 s ago (its history), for braking."""
+        mask = hist.shape[1]
+        k = max(mask - 6, 0)
+        return np.array([float(np.hypot(*hist[i, k, 2:4])) for i in others])
+
+    def _classify(self, pos_N2, head_N, vel_N2, v_N, path_P2, s_P, path_lanes, v_past=None, on_ring=False):
+        """Leader on the ego's path, and predictions of the others (list of [T, 2] arrays)."""
+        leader_gap, leader_v = None, 0.0
+        preds, lanes_N = [], []
+        for k in range(len(pos_N2)):
+            loc = self.lane_graph.locate(pos_N2[k], float(head_N[k]), max_heading_error=np.pi / 3)
+            lane_id = loc[0] if loc is not None and loc[2] < 2.5 else None
+            lanes_N.append(lane_id)
+            if on_ring and lane_id is not None and v_past is not None and self._entry_depth(lane_id):
+                # On the ring we have the right of way: a car on an entry that is waiting
+                # or braking is yielding to us (one that ignores us does not brake).
+                # One that keeps coming will merge in: follow where it will be on our path
+                # (and one already at the merge, waiting or not, sticks out into the ring).
+                merge = self._merge_position(lane_id, loc[1], path_P2, s_P, path_lanes)
+                yielding = v_N[k] < 2.5 or v_N[k] < v_past[k] - 0.4
+                if merge is None:
+                    if yielding:
+                        continue
+                else:
+                    s_virtual, remaining = merge
+                    if yielding and remaining > 6.0:
+                        continue
+                    if s_virtual > -(VEHICLE_LENGTH + 3.0):  # not clearly behind us: let it in
+                        gap = s_virtual - VEHICLE_LENGTH
+                        if leader_gap is None or gap < leader_gap:
+                            leader_gap, leader_v = gap, float(v_N[k])
+                    continue
+            dist_P = np.linalg.norm(path_P2 - pos_N2[k], axis=1)
+            j = int(np.argmin(dist_P))
+            if (lane_id is None or lane_id not in path_lanes) and s_P[j] > 0.0 and (
+                    (dist_P[j] < 2.6 and v_N[k] < 2.0) or dist_P[j] < 2.3):
+                # A (nearly) stopped car on our path, or one part-way into our lane (cutting
+                # in), whatever its lane: a leader.
+                gap = float(s_P[j]) - VEHICLE_LENGTH
+                if leader_gap is None or gap < leader_gap:
+                    leader_gap, leader_v = gap, float(v_N[k]) if v_N[k] >= 2.0 else 0.0
+            if lane_id is not None and lane_id in path_lanes:
+                if s_P[j] > 0.0:
+                    gap = float(s_P[j]) - VEHICLE_LENGTH
+                    if leader_gap is None or gap < leader_gap:
+                        leader_gap, leader_v = gap, float(v_N[k])
+                continue  # on our path: a leader, or a follower that follows us
+            if lane_id is not None and s_P[j] <= 1.0 and any(self._related(lane_id, p) for p in path_lanes):
+                continue  # beside or behind us on a lane of our road or a fork of it
+            v = float(v_N[k])
+            fut = [pos_N2[k][None] + vel_N2[k][None] * self._times[:, None]]
+            if lane_id is not None:
+                s0 = loc[1]
+                for pts, arc, _ in self._branches(lane_id):
+                    for m in self.SPEED_MULTS:
+                        d = s0 + m * v * self._times
+                        fut.append(np.stack([np.interp(d, arc, pts[:, 0]), np.interp(d, arc, pts[:, 1])], 1))
+                    if v < 6.0:  # a slow or waiting car may pull away: 2.5 m/s^2 up to 14 m/s
+                        vt = np.minimum(v + 2.5 * self._times, 14.0)
+                        d = s0 + np.cumsum(vt * DT_PRED)
+                        fut.append(np.stack([np.interp(d, arc, pts[:, 0]), np.interp(d, arc, pts[:, 1])], 1))
+            preds.append((np.stack(fut), v))
+        return leader_gap, leader_v, preds, lanes_N
+
+    def _first_conflict(self, path_P2, s_P, speed, preds) -> float | None:
+        """Arclength along the path where "go" (accelerate along it) first meets a prediction."""
+        if not preds:
             return None
-        times = np.arange(DT_PRED, cfg.conflict_horizon + 1e-9, DT_PRED)
-        ego_T2, d_T = self._go_plan(path_P2, speed, times)
-        hist = obs[MOTION_HISTORY]
+        cfg = self.settings
+        t = self._times
+        v = np.minimum(speed + self.PLAN_ACC * t, cfg.desired_speed)
+        d_T = np.cumsum(v * DT_PRED)
+        ego_T2 = np.stack([np.interp(d_T, s_P, path_P2[:, 0]), np.interp(d_T, s_P, path_P2[:, 1])], 1)
         first = None
-        for i in others:
-            p = hist[i, -1, :2].astype(np.float64)
-            rel_heading = abs((hist[i, -1, 4] + np.pi) % (2 * np.pi) - np.pi)
-            _, lat = self._project(path_P2, p[None])
-            if rel_heading < np.pi / 6 and lat[0] < 5.0:
-                continue  # same or next lane, same direction: car following and lane-change gaps
-            fut_T2 = self._predict(obs, i, times)
-            radius = cfg.conflict_radius + 0.25 * times  # uncertainty grows with time
-            hit = np.nonzero(np.linalg.norm(fut_T2 - ego_T2, axis=1) < radius)[0]
-            if len(hit):
-                # where on our path it would be: the path point nearest its predicted spot
-                s_hit, _ = self._project(path_P2, fut_T2[hit[:1]])
-                s_c = float(min(s_hit[0], d_T[hit[0]]))
+        ahead = path_P2[s_P > -2.0]
+        for fut_BT2, v_o in preds:
+            # Only a vehicle whose predicted paths actually come onto ours (not one on a
+            # parallel or oncoming lane beside it) can meet us.
+            flat = fut_BT2.reshape(-1, 2)
+            d_near = np.linalg.norm(flat[:, None] - ahead[None], axis=-1).min(1)
+            if d_near.min() > self.ON_PATH:
+                continue
+            radius = 3.0 + self.SPEED_CLEARANCE * v_o + 0.15 * t
+            hit_BT = np.linalg.norm(fut_BT2 - ego_T2[None], axis=-1) < radius[None]
+            if hit_BT.any():
+                ti = int(np.nonzero(hit_BT.any(0))[0][0])
+                s_c = float(d_T[ti])
                 first = s_c if first is None else min(first, s_c)
         return first
 
-    def _inside_crossing(self, obs, others, path_P2, s_conflict) -> bool:
-        """Committed: moving, and already so close to the conflict that stopping would
-        leave us in it."""
-        speed = float(np.hypot(*obs[MOTION_HISTORY][0, -1, 2:4]))
-        stopping = speed * speed / (2.0 * self.settings.comfort_dec)
-        return speed > 3.0 and s_conflict - self.MARGIN < stopping * 0.5
+    def _careful_lane_choice(self, info, pos_N2, vel_N2, v_N, lanes_N, speed, pose):
+        """Lane change towards the target lanes with a time gap; else slow, and stop
+        before the end of the lane (returns the lane change and a speed cap)."""
+        lane_id = info.get("ego_lane")
+        if lane_id is None:
+            return LANE_KEEP, np.inf
+        lane = self.lane_graph.lanes[lane_id]
+        optional = False
+        if self._prefer_inner(lane_id):
+            # On the ring, pass the arms' entries on the inner lane: cars joining from an
+            # arm merge into the outer lane, and one that ignores us cannot hit us there.
+            direction, side_id, optional = LANE_LEFT, lane.left, True
+        elif lane_id in self.direct_lanes or (lane_id in self._ring and self._prefer_inner(lane.right)):
+            return LANE_KEEP, np.inf
+        elif lane.left in self.direct_lanes:
+            direction, side_id = LANE_LEFT, lane.left
+        elif lane.right in self.direct_lanes:
+            direction, side_id = LANE_RIGHT, lane.right
+        else:
+            return LANE_KEEP, np.inf
+        side_chain = {side_id} | self._pred[side_id] | set(self.lane_graph.lanes[side_id].successors)
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        s_left = lane.length - float(info.get("ego_lane_s") or 0.0)
+        urgency = float(np.clip(s_left / 120.0, 0.5, 1.0))  # accept tighter gaps near the end
+        ok = True
+        for k in range(len(pos_N2)):
+            dx, dy = pos_N2[k, 0] - pose[0], pos_N2[k, 1] - pose[1]
+            x = c * dx + s * dy
+            lat = -s * dx + c * dy
+            if lanes_N[k] is not None:  # on the map: its lane says (curved roads fool offsets)
+                in_side = lanes_N[k] in side_chain
+            else:
+                in_side = abs(lat - (1.0 if direction == LANE_LEFT else -1.0) * lane.width) < 1.2
+            if not in_side:
+                continue
+            v_along = float(vel_N2[k, 0] * c + vel_N2[k, 1] * s)
+            if x >= 0:  # ahead in the target lane
+                need = 6.0 + max(0.0, speed - v_along) * 1.5
+                if x - VEHICLE_LENGTH < need:
+                    ok = False
+            else:  # behind
+                # It may not brake for us until we are in its lane: a time gap it cannot close.
+                need = (8.0 + max(0.0, v_along - speed) * 3.5 + 0.5 * v_along) * urgency
+                if -x - VEHICLE_LENGTH < need:
+                    ok = False
+        if ok:
+            return direction, np.inf
+        if optional:
+            return LANE_KEEP, np.inf
+        v_cap = float(np.sqrt(2.0 * 2.0 * max(s_left - 4.0, 0.0)))
+        return LANE_KEEP, max(v_cap, 0.0)

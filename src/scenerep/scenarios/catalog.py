@@ -63,7 +63,14 @@ class ScenarioSpec:
     warmup_s: float
     """Traffic is simulated this long before the ego enters."""
     flow_rate: float
-    """Vehicles per hour on each traffic flow (see the backend for the flows)."""
+    """Vehicles per hour on each traffic flow (see the backend for the flows).
+
+    Calibrated (`flow_scale` 1.0) so that the rule-based RDM fails the way the paper's does
+    while a careful scripted driver still succeeds: the paper's per-lane rates (100 veh/h; 80
+    on the roundabout) leave our junctions nearly empty (its SUMO traffic also blocks and
+    queues in ways IDM traffic does not), so every rate here is 5x the paper's; the double
+    merge, which has no rate in the paper, gets the heaviest (1000 veh/h per route, 4 routes).
+    """
     splits: dict[str, SplitSpec] = field(default_factory=lambda: {"train": TRAIN, "test": TEST})
 
     def episode_seed(self, split: str, index: int) -> int:
@@ -91,7 +98,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "onto its westbound rightmost lane, unsignalised T-junction, heavy traffic.",
             max_steps=400,
             warmup_s=15.0,
-            flow_rate=100.0,
+            flow_rate=500.0,
         ),
         ScenarioSpec(
             "double_merge",
@@ -100,7 +107,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "enters at A (left) and must leave at exit B (straight on, right lane).",
             max_steps=400,
             warmup_s=15.0,
-            flow_rate=100.0,
+            flow_rate=1000.0,
         ),
         ScenarioSpec(
             "roundabout_a",
@@ -108,7 +115,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "4-arm 2-lane roundabout, dense traffic; enter from the east, take the 1st exit (north).",
             max_steps=400,
             warmup_s=30.0,
-            flow_rate=80.0,
+            flow_rate=400.0,
         ),
         ScenarioSpec(
             "roundabout_b",
@@ -116,7 +123,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "4-arm 2-lane roundabout, dense traffic; enter from the east, take the 2nd exit (west).",
             max_steps=600,
             warmup_s=30.0,
-            flow_rate=80.0,
+            flow_rate=400.0,
         ),
         ScenarioSpec(
             "roundabout_c",
@@ -124,7 +131,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "4-arm 2-lane roundabout, dense traffic; enter from the east, take the 3rd exit (south).",
             max_steps=800,
             warmup_s=30.0,
-            flow_rate=80.0,
+            flow_rate=400.0,
         ),
         ScenarioSpec(
             "overtake",

@@ -105,7 +105,9 @@ def double_merge(rate: float) -> Layout:
     splits into a straight-on exit (from the right lane) and a left-bearing exit (40 degrees,
     from the left lane). Flows from each entrance to each exit weave across the segment."""
     net = RoadNetwork()
-    sp = 16.7
+    # 80 km/h: faster than the ego can drive (10 m/s), so weaving traffic closes on it fast;
+    # the authors' network says 30 m/s, which our IDM traffic cannot weave at on 197 m.
+    sp = 22.2
     L = 197.0
     a30 = np.deg2rad(30.0)
     y_left, y_right = -0.5 * W, 0.5 * W  # segment: lane 1 (left) at y=-1.6, lane 0 at +1.6

@@ -11,7 +11,14 @@ here (`DriverParams.sample`):
 |                                            | and a perception lag: time headway T = 1 + sigma s     |
 | lcImpatience ~ U[0, 1]                     | MOBIL threshold and accepted braking: a vehicle that   |
 |                                            | waits grows impatient and accepts tighter gaps         |
-| lcCooperative ~ U[0, 1]                    | MOBIL politeness p                                    |
+| lcCooperative ~ U[0, 1]                    | MOBIL politeness p; and making room: with probability  |
+|                                            | 1 - cooperativeness (drawn once per driver) a driver   |
+|                                            | does not brake for the ego cutting into its lane until |
+|                                            | the ego is (nearly) centred in it                      |
+| lcImpatience and lcCooperative together    | cut-ins: with probability (1 - cooperativeness) *      |
+|                                            | lcImpatience (once per driver) a route-needed lane     |
+|                                            | change ahead of the ego ignores the braking it imposes |
+|                                            | on the ego (never into a car alongside it)             |
 | jmIgnoreFoeProb ~ U[0, 1]                  | at a junction conflict, the vehicle that should yield  |
 |                                            | (the minor-road one; the priority-road one if the other |
 |                                            | is already moving through the junction) ignores that   |
@@ -22,7 +29,11 @@ here (`DriverParams.sample`):
 Four driver types per episode, a quarter of the traffic each, each type's means drawn
 afresh, then each vehicle's values drawn around its type's (the authors' SUMO set-up).
 As in SUMO's default (no junction collision checks between traffic), traffic vehicles do
-not crash into each other: only collisions that involve the ego are detected.
+not crash into each other: only collisions that involve the ego are detected. Two
+safeguards keep highway-env artefacts from hitting the ego: no traffic car steers into a
+lane where the ego is alongside it, and a car part-way across into the next lane also
+follows the ego ahead in that lane. Two roads that join side by side (the double merge's
+entrances, each feeding its own lane) are no conflict between traffic cars.
 """
 
 from __future__ import annotations
@@ -142,10 +153,27 @@ class TrafficVehicle(IDMVehicle):
         if self.road:
             _update_lane(self)
 
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        # An uncooperative driver does not make room for the ego cutting into its lane: it
+        # ignores it as a leader until the ego is (nearly) centred in the lane.
+        if ego_vehicle is self and front_vehicle is not None and front_vehicle is getattr(self.road, "ego", None):
+            if self._ignores_cut_in() and abs(self.lane.local_coordinates(front_vehicle.position)[1]) > 0.8:
+                front_vehicle = None
+        return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+
+    def _ignores_cut_in(self) -> bool:
+        """Drawn once per driver, with probability 1 - cooperativeness."""
+        if self.params is None:
+            return False
+        if not hasattr(self, "_cut_in_draw"):
+            self._cut_in_draw = bool(self.rng.random() < 1.0 - self.params.cooperativeness)
+        return self._cut_in_draw
+
     def act(self, action=None) -> None:
         if not self.is_yielding:
             self.target_speed = self.cruise_speed
         super().act()
+        self._watch_ego_while_changing()
         if self.params is not None and self.action:
             dawdle = self.params.imperfection * self.COMFORT_ACC_MAX * self.rng.random()
             self.action["acceleration"] = float(
@@ -156,14 +184,40 @@ class TrafficVehicle(IDMVehicle):
         # Brake to a stop, never into reverse (dawdling and yielding only slow a car down).
         self.action["acceleration"] = max(self.action["acceleration"], -max(self.speed, 0.0) / 0.1)
 
+    def _watch_ego_while_changing(self) -> None:
+        """A car part-way across into the next lane also follows the ego ahead in that lane
+        (highway-env's lane change can hover between lanes and would drive into it)."""
+        ego = getattr(self.road, "ego", None)
+        if ego is None or ego is self or not self.action:
+            return
+        lat_self = self.lane.local_coordinates(self.position)[1]
+        if abs(lat_self) < 0.5:
+            return
+        d = self.lane_distance_to(ego)
+        lat_ego = self.lane.local_coordinates(ego.position)[1]
+        if 0.0 < d < 60.0 and abs(lat_ego - lat_self) < self.WIDTH + 0.6:
+            acc = IDMVehicle.acceleration(self, self, ego)
+            self.action["acceleration"] = min(self.action["acceleration"], acc)
+
     def step(self, dt: float) -> None:
         self.wait_time = self.wait_time + dt if self.speed < 0.5 else 0.0
         super().step(dt)
 
     def change_lane_policy(self) -> None:
-        if self.lane_index == self.target_lane_index and self._strategic_change():
-            return
-        super().change_lane_policy()
+        before = self.target_lane_index
+        if not (self.lane_index == self.target_lane_index and self._strategic_change()):
+            super().change_lane_policy()
+        if self.target_lane_index != before and self._ego_alongside(self.target_lane_index):
+            self.target_lane_index = before  # nobody steers into a car beside it
+
+    def _ego_alongside(self, lane_index) -> bool:
+        ego = getattr(self.road, "ego", None)
+        if ego is None or ego is self or lane_index is None:
+            return False
+        lane = self.road.network.get_lane(lane_index)
+        s_e, lat_e = lane.local_coordinates(ego.position)
+        s_s, _ = lane.local_coordinates(self.position)
+        return abs(lat_e) < lane.width_at(s_e) and abs(s_e - s_s) < self.LENGTH + 1.5
 
     def _strategic_change(self) -> bool:
         """Change towards the lane this road's end connects to the route's next road."""
@@ -186,14 +240,29 @@ class TrafficVehicle(IDMVehicle):
         target = (_from, _to, step_id)
         new_pre, new_fol = self.road.neighbour_vehicles(self, target)
         braking_ok = self.LANE_CHANGE_MAX_BRAKING_IMPOSED * (1.0 + 2.0 * urgency)
+        ego = getattr(self.road, "ego", None)
+        if new_fol is not None and new_fol is ego and self._forces_in(ego):
+            if self.lane_distance_to(ego) < -(self.LENGTH + 2.0):
+                new_fol = None  # an uncooperative, impatient driver cuts in ahead of the ego
         if new_fol is not None:
             a_fol = self.acceleration(ego_vehicle=new_fol, front_vehicle=self)
             if a_fol < -braking_ok:
                 return True  # wait for a gap, keep the lane
-        if new_pre is not None and self.lane_distance_to(new_pre) < self.LENGTH:
-            return True
+        if new_pre is not None and (self.lane_distance_to(new_pre) < self.LENGTH
+                                    or IDMVehicle.acceleration(self, self, new_pre) < -braking_ok):
+            return True  # no room behind the new leader
         self.target_lane_index = target
         return True
+
+
+    def _forces_in(self, ego) -> bool:
+        """Whether this driver's route-needed lane change ignores the ego's gap: drawn once
+        per (driver, ego) with probability (1 - cooperativeness) * lc_impatience."""
+        if self.params is None or ego is None:
+            return False
+        if not hasattr(self, "_force_draw"):
+            self._force_draw = bool(self.rng.random() < (1.0 - self.params.cooperativeness) * self.params.lc_impatience)
+        return self._force_draw
 
 
 def _connects(net, lane_index, next_road: tuple[str, str]) -> bool:
@@ -224,7 +293,7 @@ class JunctionRoad(Road):
         self.junction_roads = junction_roads
         self.ego = None
         self.steps = 0
-        self._ignores: dict[tuple[int, int], bool] = {}
+        self._ignores: dict[tuple, bool] = {}
 
     def step(self, dt: float) -> None:
         self.steps += 1
@@ -239,7 +308,7 @@ class JunctionRoad(Road):
                     ego.handle_collisions(other, dt)
 
     def _ignores_foe(self, v: TrafficVehicle, foe) -> bool:
-        key = (id(v), id(foe))
+        key = (v, foe)  # the objects, not id(): a despawned car's id may be reused
         if key not in self._ignores:
             p = v.params.ignore_foe_prob if v.params else 0.0
             self._ignores[key] = bool(self.rng.random() < p)
@@ -271,6 +340,8 @@ class JunctionRoad(Road):
             a, b = vs[i], vs[j]
             if a.lane_index[:2] == b.lane_index[:2] or _same_lane_chain(a, b):
                 continue  # car following handles vehicles on the same road
+            if a is not self.ego and b is not self.ego and _parallel_join(a, b):
+                continue  # two roads joining side by side (the merge's entrances): no conflict
             yielder, foe = self._who_yields(a, b)
             if self._inside(yielder) and not self._inside(foe):
                 # SUMO's rule: a foe already moving through the junction is yielded to, even
@@ -296,3 +367,13 @@ def _same_lane_chain(a, b) -> bool:
     """Whether one vehicle's lane leads straight into the other's (a queue, not a conflict)."""
     la, lb = a.lane_index, b.lane_index
     return la[1] == lb[0] or lb[1] == la[0]
+
+
+def _parallel_join(a, b) -> bool:
+    """Whether the two vehicles' lanes end at the same node but side by side (each feeds its
+    own lane of the next road), so their paths never cross."""
+    if a.lane_index[1] != b.lane_index[1]:
+        return False
+    ea = a.lane.position(a.lane.length, 0.0)
+    eb = b.lane.position(b.lane.length, 0.0)
+    return bool(np.linalg.norm(ea - eb) > 2.5)
