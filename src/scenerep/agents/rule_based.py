@@ -60,6 +60,13 @@ VEHICLE_LENGTH = 5.0
 DT_PRED = 0.25
 
 
+def _ego_and_others(obs: dict[str, np.ndarray]) -> tuple[np.ndarray, float, list[int]]:
+    """Motion history, the ego's speed now, and the rows of the neighbours present now."""
+    hist = obs[MOTION_HISTORY]
+    valid = obs[MOTION_MASK][:, -1].astype(bool)
+    return hist, float(np.hypot(*hist[0, -1, 2:4])), [i for i in range(1, len(valid)) if valid[i]]
+
+
 class RuleBasedDriver:
     """IDM + route-following lane choice + conflict yielding, on the scene state."""
 
@@ -77,11 +84,8 @@ class RuleBasedDriver:
     # ------------------------------------------------------------------ policy
     def act(self, obs: dict[str, np.ndarray], info: dict) -> np.ndarray:
         cfg = self.settings
-        hist = obs[MOTION_HISTORY]
-        valid = obs[MOTION_MASK][:, -1].astype(bool)
-        speed = float(np.hypot(*hist[0, -1, 2:4]))
+        hist, speed, others = _ego_and_others(obs)
         path_P2 = self._own_path(obs, speed)
-        others = [i for i in range(1, len(valid)) if valid[i]]
 
         acc = self._idm(speed, cfg.desired_speed, *self._leader(obs, others, path_P2))
         if self._conflict(obs, others, path_P2, speed):
@@ -350,17 +354,11 @@ class GapAcceptanceDriver(RuleBasedDriver):
         return out
 
     # ---------------------------------------------------------------- policy
-    def reset(self) -> None:
-        self._committed = False
-
     def act(self, obs: dict[str, np.ndarray], info: dict) -> np.ndarray:
         from scenerep.scene.state import from_ego_frame
 
         cfg = self.settings
-        hist = obs[MOTION_HISTORY]
-        valid = obs[MOTION_MASK][:, -1].astype(bool)
-        speed = float(np.hypot(*hist[0, -1, 2:4]))
-        others = [i for i in range(1, len(valid)) if valid[i]]
+        hist, speed, others = _ego_and_others(obs)
         pose = tuple(info["ego_pose"])
         path = self._world_path(info)
         if path is None:  # off the map: plain driving
@@ -419,7 +417,7 @@ class GapAcceptanceDriver(RuleBasedDriver):
         if lane_id is None or s0 is None:
             return None
         pts, zones, lanes = [], [], []
-        cur, offset, length = lane_id, 0.0, 0.0
+        cur, length = lane_id, 0.0
         while cur is not None and length < self.PATH_LENGTH + s0:
             lane = self.lane_graph.lanes[cur]
             pts.append(lane.centerline_P2)
