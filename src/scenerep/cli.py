@@ -82,6 +82,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_table(args: argparse.Namespace) -> int:
+    from scenerep.evaluation import markdown_table
+
+    paths = [Path(p) / "eval.json" if Path(p).is_dir() else Path(p) for p in args.paths]
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise ValueError(f"no eval.json at: {', '.join(missing)}")
+    print(markdown_table([json.loads(p.read_text()) for p in paths]))
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from scenerep.training.runs import train_from_args
 
@@ -115,6 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     e.add_argument("--out", help="folder for eval.json, episodes.csv, trajectories/, videos/")
     e.set_defaults(func=cmd_evaluate)
+
+    tb = sub.add_parser("table", help="Markdown table of evaluation results (eval.json files or their folders)")
+    tb.add_argument("paths", nargs="+")
+    tb.set_defaults(func=cmd_table)
 
     b = sub.add_parser("bench", help="speed benchmarks (print ratios measured in one run)")
     b.add_argument("what", choices=("env", "learner"))

@@ -204,3 +204,22 @@ def format_table(summary: dict[str, Any]) -> str:
         f"{100 * summary['off_route_rate']:5.1f}  {ct_s:>9}"
     )
     return head + "\n" + row
+
+
+def markdown_table(summaries: list[dict[str, Any]]) -> str:
+    """A Markdown table of evaluation summaries (one row each), for the README."""
+    lines = [
+        "| agent | scenario | split | episodes | success % [95% CI] | collision % | stagnation % "
+        "| off-route % | completion s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in summaries:
+        lo, hi = s["success_ci95"]
+        ct = s["completion_time_s"]
+        ct_s = f"{ct['mean']:.1f} ± {ct['std']:.1f}" if ct else "-"
+        lines.append(
+            f"| {s['agent']} | {s['scenario']} | {s['split']} | {s['episodes']} | "
+            f"{100 * s['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | {100 * s['collision_rate']:.0f} | "
+            f"{100 * s['stagnation_rate']:.0f} | {100 * s['off_route_rate']:.0f} | {ct_s} |"
+        )
+    return "\n".join(lines)
