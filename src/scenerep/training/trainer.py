@@ -7,10 +7,10 @@ Checkpoints are written at episode boundaries; `resume=True` continues from the 
 (models, optimisers, alpha, replay buffer, RNG states and counters), and with one torch
 thread on CPU ends with exactly the parameters of an uninterrupted run.
 
-With `overlap` (default) the simulator steps in a worker thread while the learner
-updates in the main thread (torch releases the GIL in its kernels), so the two cores work
-at once. The update at step t then samples the buffer as it was before transition t is
-added; the order of every operation is fixed, so runs stay deterministic.
+With `overlap` (default) the simulator runs in a worker process and steps while the
+learner updates, so the two cores work at once (`env_process.py`). The update at step t
+then samples the buffer as it was before transition t is added; the order of every
+operation is fixed, so runs stay deterministic.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import os
 import shutil
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ from scenerep.evaluation import git_commit
 from scenerep.scene.spaces import StateConfig
 from scenerep.training.checkpoint import load_checkpoint, save_checkpoint
 from scenerep.training.config import AgentConfig
+from scenerep.training.env_process import EnvProcess
 from scenerep.training.replay import ReplayBuffer
 
 EPISODES_PER_SEED = 1_000_000
@@ -70,7 +70,7 @@ class TrainConfig:
     """torch CPU threads (0: torch's default). 1 leaves the other core to the simulator
     thread, is fastest for these small kernels on two cores, and is bit-reproducible."""
     overlap: bool = True
-    """Step the simulator in a worker thread while the learner updates."""
+    """Step the simulator in a worker process while the learner updates."""
     log_every: int = 200
     """Agent steps between progress.csv rows."""
     checkpoint_every: int = 10
@@ -115,8 +115,9 @@ class Trainer:
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.device = resolve_device(cfg.device)
-        self.env = ScenarioEnv(cfg.scenario, split="train", backend=cfg.backend,
-                               frame_skip=cfg.frame_skip, state=cfg.state, backend_kwargs=cfg.backend_kwargs)
+        env_kwargs = dict(scenario=cfg.scenario, split="train", backend=cfg.backend, frame_skip=cfg.frame_skip,
+                          state=cfg.state, backend_kwargs=cfg.backend_kwargs)
+        self.env: ScenarioEnv | EnvProcess = EnvProcess(**env_kwargs) if cfg.overlap else ScenarioEnv(**env_kwargs)
         self.agent: SceneRepAgent = make_agent(cfg.agent, self.env.observation_space, agent_cfg,
                                                self.device, seed=cfg.seed)
         self.buffer = ReplayBuffer(self.env.observation_space, agent_cfg.buffer_size,
@@ -168,7 +169,6 @@ class Trainer:
 
             bar = tqdm(total=cfg.steps, initial=c.step, unit="step", dynamic_ncols=True,
                        mininterval=1.0, desc=f"{cfg.agent} {cfg.scenario}")
-        pool = ThreadPoolExecutor(1) if cfg.overlap else None
         losses: dict[str, float] = {}
         t_last, step_last = time.perf_counter(), c.step
         t_start = time.perf_counter() - c.wall_s
@@ -179,10 +179,10 @@ class Trainer:
                 while c.step < cfg.steps:
                     action = self._action(obs)
                     update_now = c.step >= self.agent_cfg.warmup_steps and len(self.buffer) >= self.agent_cfg.batch_size
-                    if pool is not None and update_now:
-                        fut = pool.submit(self.env.step, action)
+                    if isinstance(self.env, EnvProcess) and update_now:
+                        self.env.step_async(action)  # the simulator steps while the learner updates
                         losses = self._update(c.step)
-                        next_obs, r, term, trunc, info = fut.result()
+                        next_obs, r, term, trunc, info = self.env.step_wait()
                     else:
                         next_obs, r, term, trunc, info = self.env.step(action)
                         if update_now:
@@ -225,12 +225,15 @@ class Trainer:
             c.wall_s = time.perf_counter() - t_start
             self._save_last()
         finally:
-            if pool is not None:
-                pool.shutdown(wait=True)
+            self.close()
             if bar is not None:
                 bar.close()
             writer.close()
         return c
+
+    def close(self) -> None:
+        """Stop the simulator (its worker process, with `overlap`)."""
+        self.env.close()
 
     def _action(self, obs) -> np.ndarray:
         if self.counters.step < self.agent_cfg.warmup_steps:
