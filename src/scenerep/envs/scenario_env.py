@@ -68,6 +68,7 @@ class ScenarioEnv(gym.Env):
         self._obs: dict[str, np.ndarray] | None = None
         self._done = True
         self._ego_lane: tuple[str, float] | None = None
+        self._ego_speed = 0.0
         self.episode_seed = -1
 
     @property
@@ -100,7 +101,7 @@ class ScenarioEnv(gym.Env):
             self._rebuild_backend()
             self.backend.reset(self.episode_seed)
         self.builder.reset()
-        self.builder.record(self.backend.vehicles())
+        self._record(self.backend.vehicles())
         self._ego_lane = self.backend.ego_lane()
         self.sim_steps = 0
         self._done = False
@@ -122,7 +123,7 @@ class ScenarioEnv(gym.Env):
                 self._rebuild_backend()
                 break
             self.sim_steps += 1
-            self.builder.record(self.backend.vehicles())
+            self._record(self.backend.vehicles())
             self._ego_lane = self.backend.ego_lane()
             outcome = self.judge.judge(
                 self._ego_lane,
@@ -155,6 +156,11 @@ class ScenarioEnv(gym.Env):
         finally:
             self.backend = make_backend(self.backend_name, self.spec_, self.split, **self._backend_kwargs)
 
+    def _record(self, vehicles) -> None:
+        """Add this step's vehicles to the history (and keep the ego's speed for `info`)."""
+        self.builder.record(vehicles)
+        self._ego_speed = float(np.hypot(*vehicles.velocity_N2[0]))
+
     def _observe(self) -> dict[str, np.ndarray]:
         return self.builder.observation(self.backend.lane_graph, self.judge.viable_lanes)
 
@@ -167,9 +173,7 @@ class ScenarioEnv(gym.Env):
             "sim_steps": self.sim_steps,
             "time_s": self.sim_steps * self.backend.dt,
             "ego_pose": np.array([x, y, h]),
-            "ego_speed": float(np.hypot(*self.backend.vehicles().velocity_N2[0]))
-            if outcome is not Outcome.SIM_ERROR
-            else 0.0,
+            "ego_speed": self._ego_speed,
             "ego_lane": self._ego_lane[0] if self._ego_lane is not None else None,
             "ego_lane_s": self._ego_lane[1] if self._ego_lane is not None else None,
             "outcome": outcome.value if outcome is not None else None,
