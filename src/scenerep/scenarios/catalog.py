@@ -82,11 +82,6 @@ class ScenarioSpec:
             raise ValueError(f"episode index must be >= 0, got {index}")
         return 2 * index + self.splits[split].seed_offset
 
-    @staticmethod
-    def split_of_seed(seed: int) -> str:
-        """The split a seed belongs to (inverse of `episode_seed`)."""
-        return "train" if seed % 2 == 0 else "test"
-
 
 SCENARIOS: dict[str, ScenarioSpec] = {
     s.name: s

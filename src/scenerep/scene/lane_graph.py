@@ -77,12 +77,6 @@ class LaneGraph:
         self._heading_Q = np.concatenate([self.lanes[i].heading_P for i in self._lane_ids]).astype(np.float64)
 
     # ------------------------------------------------------------------ queries
-    def nodes_within(self, xy: np.ndarray, radius: float) -> list[tuple[str, int]]:
-        """All (lane id, sample index) nodes within `radius` of `xy` (Algorithm 2, line 2)."""
-        d = np.hypot(*(self._points_Q2 - np.asarray(xy)[None]).T)
-        sel = np.nonzero(d < radius)[0]
-        return [(self._lane_ids[self._point_lane_Q[q]], int(self._point_index_Q[q])) for q in sel]
-
     def locate(
         self, xy: np.ndarray, heading: float | None = None, max_heading_error: float = np.pi / 2
     ) -> tuple[str, float, float] | None:

@@ -176,7 +176,7 @@ class HighwayBackend:
         # Traffic builds up before the ego enters.
         warmup_steps = int(round(self.scenario.warmup_s / self.dt))
         for _ in range(warmup_steps):
-            self._spawn_and_step(with_ego=False)
+            self._spawn_and_step()
         for lane, s, speed in self.layout.static_vehicles:
             self._add_slow_vehicle(lane, s + rng.uniform(-5, 5), speed * rng.uniform(0.8, 1.2))
         self._place_ego(rng)
@@ -263,7 +263,7 @@ class HighwayBackend:
                 keep.append(v)
         self.road.vehicles = keep
 
-    def _spawn_and_step(self, with_ego: bool) -> None:
+    def _spawn_and_step(self) -> None:
         self._spawn()
         self.road.act()
         self.road.step(self.dt)
@@ -277,7 +277,7 @@ class HighwayBackend:
 
     def step(self) -> None:
         try:
-            self._spawn_and_step(with_ego=True)
+            self._spawn_and_step()
         except (ValueError, FloatingPointError, KeyError, IndexError) as exc:  # pragma: no cover
             raise SimError(f"highway-env failed: {exc!r}") from exc
 
