@@ -147,8 +147,9 @@ def test_state_dict_roundtrip_gives_identical_actions(batches):
         agent("mst").load_state_dict(a.state_dict())
 
 
-@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("preset", sorted(p for p, f in PRESETS.items() if f["encoder"] != "cnn"))
 def test_presets_update_and_act(batches, preset):
+    """Every vector-state preset (DrQ's image agent: tests/test_baselines.py)."""
     ag = make_agent(preset, observation_space(CFG), AGENT_CFG, seed=0)
     out = ag.update(batches[0])
     for key in ("loss_critic", "loss_actor", "loss_alpha", "alpha", "entropy", "q_mean"):

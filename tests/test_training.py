@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from scenerep.agents.registry import LEARNED
+from scenerep.agents.sac import PRESETS
 from scenerep.cli import main
 from scenerep.training.checkpoint import CheckpointError
 from scenerep.training.config import AgentConfig
@@ -25,8 +25,9 @@ def _train(tmp_path, name="run", steps=120, agent="scenerep", **kw):
     return trainer, trainer.train()
 
 
-@pytest.mark.parametrize("preset", LEARNED)
+@pytest.mark.parametrize("preset", PRESETS)
 def test_every_preset_trains_and_writes_a_run(tmp_path, preset):
+    """Every SAC-family agent (Scene-Rep, ablations, SAC-LSTM, DrQ) trains and writes a run."""
     trainer, c = _train(tmp_path, agent=preset)
     run = tmp_path / "run"
     assert c.step == 120

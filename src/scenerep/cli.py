@@ -45,7 +45,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         make_policy, agent_name, run_cfg = load_run_policy(Path(args.run), args.checkpoint, args.device)
         scenario = args.scenario or run_cfg["env"]["scenario"]
         backend = args.backend or run_cfg["env"]["backend"]
-        env_kwargs = {"frame_skip": run_cfg["env"]["frame_skip"], "state": run_cfg["env"]["state"]}
+        from scenerep.training.trainer import run_env_kwargs
+
+        env_kwargs = run_env_kwargs(run_cfg)
     else:
         if args.agent is None:
             print("error: give --agent NAME (rule-based) or --run RUN (a trained agent)", file=sys.stderr)
@@ -90,6 +92,49 @@ def cmd_table(args: argparse.Namespace) -> int:
     if missing:
         raise ValueError(f"no eval.json at: {', '.join(missing)}")
     print(markdown_table([json.loads(p.read_text()) for p in paths]))
+    return 0
+
+
+def cmd_render_state(args: argparse.Namespace) -> int:
+    """Write the raster frames the image agents (drq, ppo) observe, one PNG per step."""
+    from dataclasses import replace
+
+    from scenerep.agents.registry import make_rule_based
+    from scenerep.envs.scenario_env import ScenarioEnv
+    from scenerep.scene.raster import RasterConfig, write_png
+    from scenerep.scene.spaces import BEV
+
+    raster = replace(RasterConfig(), **{k: v for k, v in (("size", args.size), ("resolution", args.resolution),
+                                                           ("frames", args.frames)) if v is not None})
+    env = ScenarioEnv(scenario=args.scenario, split=args.split, frame_skip=args.frame_skip, raster=raster)
+    policy = make_rule_based(args.agent, env)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    obs, info = env.reset(seed=args.episode)
+    policy.reset()
+    written = 0
+    try:
+        for t in range(args.steps):
+            if t % args.every == 0:
+                write_png(obs[BEV], out / f"step_{t:04d}.png")
+                written += 1
+            obs, _, term, trunc, info = env.step(policy.act(obs, info))
+            if term or trunc:
+                break
+    finally:
+        env.close()
+    print(f"wrote {written} PNGs ({raster.frames} frames each, oldest left; {raster.size}x{raster.size} px at "
+          f"{raster.resolution} m/px) to {out}")
+    return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from scenerep.agents.dt import collect_dataset
+
+    ds = collect_dataset(Path(args.run), args.episodes, out=Path(args.out), max_attempts=args.max_attempts,
+                         split=args.split, device=args.device)
+    print(f"kept {len(ds)} successful episodes ({ds.num_steps} steps) in {args.out}; "
+          f"attempted {ds.meta.get('episodes_attempted')}")
     return 0
 
 
@@ -147,6 +192,29 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a learned agent (Algorithm 1)")
     add_train_arguments(t)
     t.set_defaults(func=cmd_train)
+    r = sub.add_parser("render-state", help="write the raster frames image agents see, as PNGs")
+    r.add_argument("--scenario", type=_scenario, default="left_turn")
+    r.add_argument("--split", default="test", choices=SPLITS)
+    r.add_argument("--episode", type=int, default=0)
+    r.add_argument("--agent", default="rdm", choices=("rdm", "careful"), help="who drives meanwhile")
+    r.add_argument("--steps", type=int, default=30, help="agent steps to run")
+    r.add_argument("--every", type=int, default=10, help="write a PNG every this many steps")
+    r.add_argument("--frame-skip", type=int, default=3)
+    r.add_argument("--size", type=int, default=None, help="pixels per side (default 80)")
+    r.add_argument("--resolution", type=float, default=None, help="metres per pixel (default 0.4)")
+    r.add_argument("--frames", type=int, default=None, help="stacked frames (default 3)")
+    r.add_argument("--out", default="runs/render_state")
+    r.set_defaults(func=cmd_render_state)
+
+    c = sub.add_parser("collect", help="record successful episodes of a trained run (Decision Transformer data)")
+    c.add_argument("--run", required=True, help="a training run folder (its best checkpoint drives)")
+    c.add_argument("--episodes", type=int, default=500, help="successful episodes to keep")
+    c.add_argument("--max-attempts", type=int, default=None, help="give up after this many episodes (default 20x)")
+    c.add_argument("--split", default="train", choices=SPLITS)
+    c.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    c.add_argument("--out", required=True, help="dataset file (.npz)")
+    c.set_defaults(func=cmd_collect)
+
     d = sub.add_parser("demo", help="short training + test evaluation + a rendered episode")
     d.add_argument("--out", default="runs/demo")
     d.set_defaults(func=cmd_demo)

@@ -36,23 +36,36 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from scenerep.models.cnn import ConvEncoder
 from scenerep.models.heads import DoubleQHead, GaussianActor
 from scenerep.models.mst import MultiStageTransformer
+from scenerep.models.recurrent import RecurrentSceneEncoder
 from scenerep.models.slt import SequentialLatentTransformer
-from scenerep.scene.spaces import CANDIDATE_ROUTES, MOTION_HISTORY, OBS_KEYS, StateConfig
-from scenerep.training.augment import random_rotation
+from scenerep.scene.spaces import BEV, CANDIDATE_ROUTES, MOTION_HISTORY, OBS_KEYS, StateConfig
+from scenerep.training.augment import random_rotation, random_shift
 from scenerep.training.config import AgentConfig
 from scenerep.training.replay import ReplayBatch
 
 ACTION_DIM = 2
 
-#: Paper variants (Table V ablations): which parts an agent has.
-PRESETS: dict[str, dict[str, bool]] = {
-    "scenerep": dict(use_slt=True, use_routes=True, use_ego_routes=True),
-    "mst": dict(use_slt=False, use_routes=True, use_ego_routes=True),
-    "mst-no-ego-routes": dict(use_slt=False, use_routes=True, use_ego_routes=False),
-    "mst-no-routes": dict(use_slt=False, use_routes=False, use_ego_routes=False),
-    "slt-no-routes": dict(use_slt=True, use_routes=False, use_ego_routes=False),
+#: Paper variants (Table V ablations) and the SAC baselines: which parts an agent has.
+#: `encoder`: "mst" (Section III-B), "lstm" (baseline 2, `models.recurrent`) or "cnn"
+#: (DrQ, baseline 1, on raster frames; `models.cnn`, random-shift augmentation).
+PRESETS: dict[str, dict[str, Any]] = {
+    "scenerep": dict(encoder="mst", use_slt=True, use_routes=True, use_ego_routes=True),
+    "mst": dict(encoder="mst", use_slt=False, use_routes=True, use_ego_routes=True),
+    "mst-no-ego-routes": dict(encoder="mst", use_slt=False, use_routes=True, use_ego_routes=False),
+    "mst-no-routes": dict(encoder="mst", use_slt=False, use_routes=False, use_ego_routes=False),
+    "slt-no-routes": dict(encoder="mst", use_slt=True, use_routes=False, use_ego_routes=False),
+    "sac-lstm": dict(encoder="lstm", use_slt=False),
+    "drq": dict(encoder="cnn", use_slt=False),
+}
+
+#: Settings where a baseline's own paper differs from Table II (`original-code.md`);
+#: applied as the defaults of that agent, still overridable on the CLI.
+PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
+    "sac-lstm": dict(augment=False),  # plain SAC: upsilon is part of the Scene-Rep method
+    "drq": dict(augment=False, batch_size=128, tau=0.01, init_alpha=0.1, lr=1e-4),
 }
 
 
@@ -101,9 +114,13 @@ class SceneRepAgent:
         preset: str = "scenerep",
         device: str | torch.device = "cpu",
         seed: int = 0,
+        image_channels: int | None = None,
     ) -> None:
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+        if PRESETS[preset]["encoder"] == "cnn" and not image_channels:
+            raise ValueError(f"agent {preset!r} sees raster frames: the env needs `raster` set "
+                             f"(observation key {BEV!r}), and image_channels its channel count")
         self.preset = preset
         self.config = cfg = config or AgentConfig()
         self.state_cfg = state_cfg
@@ -112,18 +129,28 @@ class SceneRepAgent:
         self.use_slt = flags["use_slt"] and cfg.slt_horizon >= 1
         self.num_updates = 0
 
+        self.image = flags["encoder"] == "cnn"
+        self.obs_keys: tuple[str, ...] = (BEV,) if self.image else OBS_KEYS
         with torch.random.fork_rng(devices=[]):  # seeded init without touching global RNG
             torch.manual_seed(seed)
-            self.encoder = MultiStageTransformer(
-                state_cfg,
-                width=cfg.width,
-                heads=cfg.heads,
-                use_routes=flags["use_routes"],
-                use_ego_routes=flags["use_ego_routes"],
-                type_embedding_dim=cfg.type_embedding_dim,
-                pos_scale=cfg.pos_scale,
-                speed_scale=cfg.speed_scale,
-            ).to(self.device)
+            self.encoder: nn.Module
+            if flags["encoder"] == "mst":
+                self.encoder = MultiStageTransformer(
+                    state_cfg,
+                    width=cfg.width,
+                    heads=cfg.heads,
+                    use_routes=flags["use_routes"],
+                    use_ego_routes=flags["use_ego_routes"],
+                    type_embedding_dim=cfg.type_embedding_dim,
+                    pos_scale=cfg.pos_scale,
+                    speed_scale=cfg.speed_scale,
+                )
+            elif flags["encoder"] == "lstm":
+                self.encoder = RecurrentSceneEncoder(state_cfg, width=cfg.width, hidden=cfg.lstm_hidden,
+                                                     pos_scale=cfg.pos_scale, speed_scale=cfg.speed_scale)
+            else:
+                self.encoder = ConvEncoder(int(image_channels), width=cfg.width)
+            self.encoder.to(self.device)
             self.critic = DoubleQHead(cfg.width, ACTION_DIM, cfg.critic_hidden).to(self.device)
             self.actor = GaussianActor(
                 cfg.width, ACTION_DIM, cfg.actor_hidden, cfg.log_std_min, cfg.log_std_max
@@ -185,8 +212,9 @@ class SceneRepAgent:
     @torch.no_grad()
     def act(self, obs: Mapping[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
         """Action for one observation (or a batch): tanh-squashed, in [-1, 1]^2."""
-        batched = np.ndim(obs[MOTION_HISTORY]) == 4
-        obs_t = {k: torch.as_tensor(np.asarray(obs[k]), device=self.device) for k in OBS_KEYS}
+        key = self.obs_keys[0]
+        batched = np.ndim(obs[key]) == 4  # one observation is 3-D ([N, T, F] or [C, H, W])
+        obs_t = {k: torch.as_tensor(np.asarray(obs[k]), device=self.device) for k in self.obs_keys}
         if not batched:
             obs_t = {k: v.unsqueeze(0) for k, v in obs_t.items()}
         with self._autocast():
@@ -220,6 +248,8 @@ class SceneRepAgent:
 
     def compute_losses(self, batch: ReplayBatch) -> UpdateLosses:
         """All losses of one update at the current parameters, from one encoding."""
+        if self.image:
+            return self._drq_losses(batch)
         cfg = self.config
         Tf = cfg.slt_horizon if self.slt is not None else 0
         alpha = self.log_alpha.exp().detach()
@@ -268,6 +298,38 @@ class SceneRepAgent:
                 )
         stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2B1.detach().mean()}
         return UpdateLosses(loss_critic, loss_actor, loss_alpha, loss_slt, stats)
+
+    def _drq_losses(self, batch: ReplayBatch) -> UpdateLosses:
+        """DrQ (Kostrikov et al. 2021): critic loss averaged over M random-shift views of
+        s_t, TD target averaged over K views of s_{t+1} (K = M = `drq_views`); the actor
+        and temperature see the first view's latent with gradient stopped."""
+        cfg = self.config
+        K = cfg.drq_views
+        alpha = self.log_alpha.exp().detach()
+        B = batch.action.shape[0]
+
+        def views(img: Tensor) -> Tensor:
+            return torch.cat([random_shift(img, cfg.image_pad, generator=self.generator) for _ in range(K)])
+
+        with self._autocast():
+            h_t = self.encoder({BEV: views(batch.obs[BEV])})  # [K B, D]
+            with torch.no_grad():
+                img_next = views(batch.next_obs[BEV])
+                h_next = self.encoder({BEV: img_next})
+                h_bar_next = self.target_encoder({BEV: img_next})
+                a_next, logp_next = self.actor.sample(h_next, self.generator)
+                y_q = self.target_critic(h_bar_next, a_next).min(0).values - alpha * logp_next  # [K B, 1]
+                y_q = y_q.view(K, B, 1).mean(0)  # average over the K target views
+                td_target = batch.reward[:, None] + cfg.gamma * (1.0 - batch.done[:, None]) * y_q
+            q_2X1 = self.critic(h_t, batch.action.repeat(K, 1))
+            loss_critic = ((q_2X1 - td_target.repeat(K, 1)) ** 2).mean(dim=(1, 2)).sum()
+            h_sg = h_t[:B].detach()
+            a_pi, logp_pi = self.actor.sample(h_sg, self.generator)
+            q_pi = self.critic(h_sg, a_pi).min(0).values
+            loss_actor = (alpha * logp_pi - q_pi).mean()
+            loss_alpha = -(self.log_alpha.exp() * (logp_pi.detach() + cfg.target_entropy)).mean()
+        stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2X1.detach().mean()}
+        return UpdateLosses(loss_critic, loss_actor, loss_alpha, None, stats)
 
     def update(self, batch: ReplayBatch) -> dict[str, float]:
         """One gradient step of every optimiser; returns named losses and statistics.
@@ -361,8 +423,14 @@ def make_agent(
     config: AgentConfig | None = None,
     device: str | torch.device = "cpu",
     seed: int = 0,
+    image_channels: int | None = None,
 ) -> SceneRepAgent:
-    """Build one of `PRESETS` for an observation space (or its `StateConfig`)."""
-    state_cfg = obs_space if isinstance(obs_space, StateConfig) else state_config_from_space(obs_space)
+    """Build one of `PRESETS` for an observation space (or its `StateConfig`; image
+    agents then need `image_channels`)."""
+    if isinstance(obs_space, StateConfig):
+        state_cfg, channels = obs_space, image_channels
+    else:
+        state_cfg = state_config_from_space(obs_space)
+        channels = obs_space[BEV].shape[0] if BEV in obs_space.spaces else image_channels
     config = replace(config) if config is not None else AgentConfig()
-    return SceneRepAgent(state_cfg, config, preset=preset, device=device, seed=seed)
+    return SceneRepAgent(state_cfg, config, preset=preset, device=device, seed=seed, image_channels=channels)

@@ -1,12 +1,15 @@
 """`ScenarioEnv`: one urban scenario as a gymnasium environment, on any backend.
 
-Observation: the paper's scene state (`scenerep.scene.spaces`). Action: the hybrid action
+Observation: the paper's scene state (`scenerep.scene.spaces`); with `raster` set, also
+the last `frames` bird's-eye raster frames under key "bev" (`scenerep.scene.raster`, for
+the image baselines). Action: the hybrid action
 (`scenerep.envs.action`). Reward: Eq. 15 (+1 target, -1 collision or leaving the viable
 routes, else 0). Every episode ends with one outcome in `info["outcome"]`.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import asdict
 from typing import Any
 
@@ -18,8 +21,18 @@ from scenerep.backends.base import SimError
 from scenerep.envs.action import action_space, decode_action
 from scenerep.scenarios.catalog import get_scenario
 from scenerep.scene.outcome import Outcome, OutcomeJudge, reward
-from scenerep.scene.spaces import StateConfig, observation_space
-from scenerep.scene.state import SceneStateBuilder
+from scenerep.scene.raster import CHANNELS, BevRasterizer, RasterConfig
+from scenerep.scene.spaces import BEV, CANDIDATE_ROUTES, ROUTE_MASK, StateConfig, observation_space
+from scenerep.scene.state import SceneStateBuilder, from_ego_frame
+
+
+def env_observation_space(state: StateConfig, raster: RasterConfig | None = None) -> gym.spaces.Dict:
+    """The scene state's Dict space, plus the stacked raster frames when `raster` is set."""
+    space = observation_space(state)
+    if raster is None:
+        return space
+    shape = (raster.frames * len(CHANNELS), raster.size, raster.size)
+    return gym.spaces.Dict({**space.spaces, BEV: gym.spaces.Box(0, 255, shape, np.uint8)})
 
 
 class ScenarioEnv(gym.Env):
@@ -41,6 +54,7 @@ class ScenarioEnv(gym.Env):
         render_mode: str | None = None,
         state: StateConfig | dict | None = None,
         backend_kwargs: dict | None = None,
+        raster: RasterConfig | dict | None = None,
         **state_kwargs: Any,
     ) -> None:
         self.spec_ = get_scenario(scenario)
@@ -61,7 +75,12 @@ class ScenarioEnv(gym.Env):
         self.backend = make_backend(backend, self.spec_, split, **self._backend_kwargs)
         self.judge = OutcomeJudge(self.backend.lane_graph, self.backend.mission, self.spec_.max_steps)
         self.builder = SceneStateBuilder(self.state_cfg)
-        self.observation_space = observation_space(self.state_cfg)
+        if isinstance(raster, dict):
+            raster = RasterConfig(**raster) if raster else None
+        self.raster_cfg: RasterConfig | None = raster
+        self._rasterizer: BevRasterizer | None = None
+        self._frames: deque[np.ndarray] = deque(maxlen=raster.frames if raster else 1)
+        self.observation_space = env_observation_space(self.state_cfg, raster)
         self.action_space = action_space()
         self.sim_steps = 0
         self.episode_index = -1
@@ -84,6 +103,7 @@ class ScenarioEnv(gym.Env):
             "frame_skip": self.frame_skip,
             "state": asdict(self.state_cfg),
             "backend_kwargs": dict(self._backend_kwargs),
+            "raster": asdict(self.raster_cfg) if self.raster_cfg is not None else None,
         }
 
     # ------------------------------------------------------------------ gym API
@@ -105,6 +125,7 @@ class ScenarioEnv(gym.Env):
         self._ego_lane = self.backend.ego_lane()
         self.sim_steps = 0
         self._done = False
+        self._frames.clear()
         self._obs = self._observe()
         return self._obs, self._info(None)
 
@@ -162,7 +183,29 @@ class ScenarioEnv(gym.Env):
         self._ego_speed = float(np.hypot(*vehicles.velocity_N2[0]))
 
     def _observe(self) -> dict[str, np.ndarray]:
-        return self.builder.observation(self.backend.lane_graph, self.judge.viable_lanes)
+        obs = self.builder.observation(self.backend.lane_graph, self.judge.viable_lanes)
+        if self.raster_cfg is not None:
+            obs[BEV] = self._raster_stack(obs)
+        return obs
+
+    def _raster_stack(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Render this decision step's frame and stack the last `frames` (oldest first);
+        at an episode start the first frame fills the stack."""
+        graph = self.backend.lane_graph
+        if self._rasterizer is None or self._rasterizer.graph is not graph:
+            self._rasterizer = BevRasterizer(graph, self.raster_cfg)
+        pose = self.builder.ego_world_pose()
+        routes = []
+        for route_P3, mask_P in zip(obs[CANDIDATE_ROUTES][0], obs[ROUTE_MASK][0]):
+            pts = route_P3[mask_P.astype(bool), :2]
+            if len(pts) >= 2:
+                routes.append(from_ego_frame(pts, None, pose)[0])
+        frame = self._rasterizer.render(pose, self.builder.current_vehicles(), routes)
+        if not self._frames:
+            self._frames.extend([frame] * self._frames.maxlen)
+        else:
+            self._frames.append(frame)
+        return np.concatenate(list(self._frames), axis=0)
 
     def _info(self, outcome: Outcome | None) -> dict[str, Any]:
         x, y, h = self.builder.ego_world_pose()

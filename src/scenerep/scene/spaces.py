@@ -13,6 +13,7 @@ MOTION_MASK = "motion_mask"  # [n+1, T_h] 1 where a history step is real
 CANDIDATE_ROUTES = "candidate_routes"  # [n+1, N_k, T_K, 3] (x, y, heading), ego frame
 ROUTE_MASK = "route_mask"  # [n+1, N_k, T_K] 1 where a waypoint is real
 OBS_KEYS = (MOTION_HISTORY, MOTION_MASK, CANDIDATE_ROUTES, ROUTE_MASK)
+BEV = "bev"  # [frames * channels, H, W] uint8 raster frames, only for image agents (env `raster`)
 
 #: Bound on ego-frame coordinates and speeds in the Box spaces (metres, m/s).
 COORD_BOUND = 1.0e3

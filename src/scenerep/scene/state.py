@@ -118,6 +118,10 @@ class SceneStateBuilder:
         cur = self._require_current()
         return float(cur.position_N2[0, 0]), float(cur.position_N2[0, 1]), float(cur.heading_N[0])
 
+    def current_vehicles(self) -> VehicleStates:
+        """The vehicles of the last recorded step (ego at index 0), world frame."""
+        return self._require_current()
+
     def observed_indices(self) -> np.ndarray:
         """Indices into the last `VehicleStates` of the observed rows: ego, then neighbours."""
         cur = self._require_current()

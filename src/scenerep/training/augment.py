@@ -93,3 +93,22 @@ def random_rotation(
     angle_S = (2.0 * u - 1.0) * max_angle
     angle_L = angle_S.view(*lead[:sample_dims], *(1,) * (len(lead) - sample_dims)).expand(lead)
     return rotate_scene(obs, angle_L), angle_L
+
+
+def random_shift(img_BCHW: Tensor, pad: int = 4, *, generator: torch.Generator | None = None) -> Tensor:
+    """DrQ's image augmentation: pad by `pad` pixels (edge replicate), crop back at a
+    random integer offset in [0, 2 pad] per sample. Every pixel moves by at most `pad`,
+    and all channels (stacked frames) of a sample move together."""
+    if pad < 0:
+        raise ValueError(f"pad must be >= 0, got {pad}")
+    if pad == 0:
+        return img_BCHW
+    B, C, H, W = img_BCHW.shape
+    x = img_BCHW.float() if not img_BCHW.is_floating_point() else img_BCHW
+    padded = torch.nn.functional.pad(x, (pad, pad, pad, pad), mode="replicate").to(img_BCHW.dtype)
+    off_B2 = torch.randint(0, 2 * pad + 1, (B, 2), generator=generator, device=img_BCHW.device)
+    rows_BH = off_B2[:, :1] + torch.arange(H, device=img_BCHW.device)
+    cols_BW = off_B2[:, 1:] + torch.arange(W, device=img_BCHW.device)
+    b = torch.arange(B, device=img_BCHW.device)[:, None, None]
+    out_BHWC = padded.permute(0, 2, 3, 1)[b, rows_BH[:, :, None], cols_BW[:, None, :]]
+    return out_BHWC.permute(0, 3, 1, 2).contiguous()

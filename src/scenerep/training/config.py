@@ -65,6 +65,13 @@ class AgentConfig:
     """Replay capacity N_buffer, in stored observations."""
     warmup_steps: int = 5_000
     """N_init: uniformly random actions before learning starts."""
+    # --- baselines (SAC-LSTM, DrQ) ---
+    lstm_hidden: int = 256
+    """sac-lstm: LSTM hidden size over each vehicle's history (authors' SAC baseline: 256)."""
+    image_pad: int = 4
+    """drq: random-shift augmentation pad in pixels (DrQ's value)."""
+    drq_views: int = 2
+    """drq: augmented views K = M averaged in the TD target and the critic loss."""
     # --- speed ---
     bf16_autocast: bool = False
     """Run encoder and heads under CPU bfloat16 autocast (AMX); losses stay float32."""
@@ -74,7 +81,9 @@ class AgentConfig:
             raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
         if self.slt_horizon < 0:
             raise ValueError(f"slt_horizon must be >= 0, got {self.slt_horizon}")
-        for name in ("batch_size", "buffer_size", "width", "heads"):
+        if self.image_pad < 0:
+            raise ValueError(f"image_pad must be >= 0, got {self.image_pad}")
+        for name in ("batch_size", "buffer_size", "width", "heads", "lstm_hidden", "drq_views"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         self.critic_hidden = tuple(self.critic_hidden)

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from scenerep.scene.spaces import OBS_KEYS, StateConfig, observation_space
+from scenerep.scene.spaces import StateConfig, observation_space
 from scenerep.training.checkpoint import atomic_write as _atomic_write
 
 FORMAT = "scenerep-replay"
@@ -90,10 +90,12 @@ class ReplayBuffer:
         self.action_dim = action_dim
         self.device = torch.device(device)
         self.rng = np.random.default_rng(seed)
-        self.obs_shapes = {k: tuple(space[k].shape) for k in OBS_KEYS}
-        self.obs_dtypes = {k: np.dtype(space[k].dtype) for k in OBS_KEYS}
+        self.keys: tuple[str, ...] = tuple(space.spaces)
+        """Observation keys stored (the scene state's, plus e.g. raster frames)."""
+        self.obs_shapes = {k: tuple(space[k].shape) for k in self.keys}
+        self.obs_dtypes = {k: np.dtype(space[k].dtype) for k in self.keys}
         self._warn_if_too_big()
-        self.obs = {k: np.zeros((capacity, *self.obs_shapes[k]), self.obs_dtypes[k]) for k in OBS_KEYS}
+        self.obs = {k: np.zeros((capacity, *self.obs_shapes[k]), self.obs_dtypes[k]) for k in self.keys}
         self.action = np.zeros((capacity, action_dim), np.float32)
         self.reward = np.zeros(capacity, np.float32)
         self.terminated = np.zeros(capacity, np.bool_)
@@ -153,11 +155,11 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ writing
     def _write_obs(self, row: int, obs: Mapping[str, np.ndarray]) -> None:
-        for k in OBS_KEYS:
+        for k in self.keys:
             self.obs[k][row] = obs[k]
 
     def _obs_equal(self, row: int, obs: Mapping[str, np.ndarray]) -> bool:
-        return all(np.array_equal(self.obs[k][row], obs[k]) for k in OBS_KEYS)
+        return all(np.array_equal(self.obs[k][row], obs[k]) for k in self.keys)
 
     def _clear_row(self, row: int) -> None:
         self.action[row] = 0.0
@@ -251,7 +253,7 @@ class ReplayBuffer:
             return torch.from_numpy(np.ascontiguousarray(a)).to(self.device)
 
         window: dict[str, np.ndarray] = {}
-        for k in OBS_KEYS:
+        for k in self.keys:
             w = self.obs[k][rows_BW]  # [B, W, ...]
             extra = (1,) * (w.ndim - 2)
             window[k] = w * valid_BW.reshape(*valid_BW.shape, *extra).astype(w.dtype)
@@ -310,7 +312,7 @@ class ReplayBuffer:
         space = gym.spaces.Dict(
             {
                 k: gym.spaces.Box(-np.inf, np.inf, tuple(meta["obs_shapes"][k]), np.dtype(meta["obs_dtypes"][k]))
-                for k in OBS_KEYS
+                for k in meta["obs_shapes"]
             }
         )
         buf = cls(space, meta["capacity"], meta["future_horizon"], meta["action_dim"], device)

@@ -19,7 +19,7 @@ from scenerep.training.config import AgentConfig
 from scenerep.training.trainer import TrainConfig, Trainer, load_agent
 
 #: TrainConfig fields set by hand-written options (or not exposed).
-_MANUAL = {"state", "backend_kwargs"}
+_MANUAL = {"state", "backend_kwargs", "raster"}
 
 
 @lru_cache(maxsize=None)
@@ -35,35 +35,64 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def _add_option(group, name: str, hint: Any, help_: str) -> None:
+    flag = "--" + name.replace("_", "-")
+    if hint is bool:
+        group.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_)
+    elif typing.get_origin(hint) is tuple:
+        group.add_argument(flag, dest=name, type=int, nargs="+", default=None, help=help_)
+    else:
+        group.add_argument(flag, dest=name, type=hint, default=None, help=help_)
+
+
+def _default(f: dataclasses.Field) -> Any:
+    return f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+
+
 def _add_dataclass_options(parser: argparse.ArgumentParser, cls: type, skip: set[str], title: str) -> None:
     group = parser.add_argument_group(title)
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
-        if f.name in skip:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        help_ = f"{docs.get(f.name, '')} (default: {default})"
-        hint = hints[f.name]
-        if hint is bool:
-            group.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=help_)
-        elif typing.get_origin(hint) is tuple:
-            group.add_argument(flag, dest=f.name, type=int, nargs="+", default=None, help=help_)
-        else:
-            group.add_argument(flag, dest=f.name, type=hint, default=None, help=help_)
+        if f.name not in skip:
+            _add_option(group, f.name, hints[f.name], f"{docs.get(f.name, '')} (default: {_default(f)})")
+
+
+def _agent_config_classes() -> dict[str, type]:
+    """Settings dataclass -> the agents it configures (for option help)."""
+    from scenerep.agents.dt import DTConfig
+    from scenerep.agents.ppo import PPOConfig
+
+    return {AgentConfig: "SAC family: scenerep, mst*, slt-no-routes, sac-lstm, drq", PPOConfig: "ppo",
+            DTConfig: "dt"}
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """`scenerep train` options: every TrainConfig and AgentConfig field, plus a few more."""
+    """`scenerep train` options: every TrainConfig field and every field of the agents'
+    configs (AgentConfig, PPOConfig, DTConfig), plus a few more. A field several agents
+    share (`--lr`, `--gamma`, ...) is one option applied to whichever agent is trained."""
     from scenerep.agents.registry import LEARNED
+    from scenerep.agents.sac import PRESET_DEFAULTS
     from scenerep.scenarios.catalog import SCENARIOS
 
     parser.add_argument("--out", required=True, help="run folder (config.json, progress.csv, checkpoints/)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--flow-scale", type=float, default=None, help="multiply the scenario's traffic flows")
+    parser.add_argument("--dataset", default=None, help="dt: episode dataset from `scenerep collect`")
     _add_dataclass_options(parser, TrainConfig, _MANUAL, "run")
-    _add_dataclass_options(parser, AgentConfig, set(), "agent (paper Table II defaults)")
+    seen: set[str] = set()
+    for cls, who in _agent_config_classes().items():
+        group = parser.add_argument_group(f"{cls.__name__} ({who}; paper / original defaults)")
+        docs, hints = field_docs(cls), typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in seen:
+                continue
+            seen.add(f.name)
+            defaults = [f"{_default(f)}"]
+            others = [f"{agent} {d[f.name]}" for agent, d in PRESET_DEFAULTS.items() if f.name in d]
+            if others:
+                defaults.append("; " + ", ".join(others))
+            _add_option(group, f.name, hints[f.name], f"{docs.get(f.name, '')} (default: {''.join(defaults)})")
     for action in parser._actions:
         if action.dest == "agent":
             action.help = f"one of: {', '.join(LEARNED)} (default: scenerep)"
@@ -71,26 +100,34 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
             action.help = f"one of: {', '.join(SCENARIOS)} (default: left_turn)"
 
 
-def configs_from_args(args: argparse.Namespace) -> tuple[TrainConfig, AgentConfig]:
-    """Dataclasses from parsed options (options left unset keep the defaults)."""
-    from scenerep.agents.registry import LEARNED
+def configs_from_args(args: argparse.Namespace) -> tuple[TrainConfig, Any]:
+    """Dataclasses from parsed options (options left unset keep the agent's defaults).
+    An option the chosen agent has no field for is an error, not silently ignored."""
+    from scenerep.agents.registry import LEARNED, config_class, default_config
     from scenerep.scenarios.catalog import get_scenario
 
-    def pick(cls: type, skip: set[str]) -> dict[str, Any]:
-        return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
-                if f.name not in skip and getattr(args, f.name, None) is not None}
-
-    train_kw = pick(TrainConfig, _MANUAL)
+    train_kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+                if f.name not in _MANUAL and getattr(args, f.name, None) is not None}
     if args.flow_scale is not None:
         train_kw["backend_kwargs"] = {"flow_scale": args.flow_scale}
     train = TrainConfig(**train_kw)
     if train.agent not in LEARNED:
         raise ValueError(f"unknown learned agent {train.agent!r}; valid: {', '.join(LEARNED)}")
     get_scenario(train.scenario)
-    return train, AgentConfig(**pick(AgentConfig, set()))
+    cls = config_class(train.agent)
+    own = {f.name for f in dataclasses.fields(cls)}
+    given = {f.name for c in _agent_config_classes() for f in dataclasses.fields(c)
+             if getattr(args, f.name, None) is not None}
+    foreign = sorted(given - own)
+    if foreign:
+        flags = ", ".join("--" + n.replace("_", "-") for n in foreign)
+        raise ValueError(f"option(s) {flags} do not apply to agent {train.agent!r} ({cls.__name__})")
+    return train, default_config(train.agent, **{n: getattr(args, n) for n in given})
 
 
 def train_from_args(args: argparse.Namespace) -> int:
+    from scenerep.agents.registry import config_class
+
     out = Path(args.out)
     if args.resume:
         saved = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
@@ -99,9 +136,15 @@ def train_from_args(args: argparse.Namespace) -> int:
         train = TrainConfig(**saved["train"])
         if args.steps is not None:
             train.steps = args.steps  # a resumed run may be extended
-        agent_cfg = AgentConfig.from_dict(saved["agent"])
+        agent_cfg = config_class(train.agent).from_dict(saved["agent"])
     else:
         train, agent_cfg = configs_from_args(args)
+    if train.agent == "dt":
+        from scenerep.training.offline import train_offline
+
+        return train_offline(train, agent_cfg, out, dataset=args.dataset, resume=args.resume)
+    if args.dataset is not None:
+        raise ValueError(f"--dataset is for agent 'dt' (offline); {train.agent!r} learns from the simulator")
     trainer = Trainer(train, agent_cfg, out, resume=args.resume)
     c = trainer.train()
     print(f"trained {c.step} steps, {c.episodes} episodes in {c.wall_s / 60:.1f} min; "
@@ -123,8 +166,14 @@ class RunPolicy:
 
 
 def load_run_policy(run: Path, which: str, device: str) -> tuple[Callable, str, dict]:
+    """(make_policy(env), agent name, run config) for evaluating a run's checkpoint."""
     agent, config = load_agent(run, which, device)
-    return (lambda env: RunPolicy(agent)), config["train"]["agent"], config
+    name = config["train"]["agent"]
+    if name == "dt":
+        from scenerep.agents.dt import DTPolicy
+
+        return (lambda env: DTPolicy(agent)), name, config
+    return (lambda env: RunPolicy(agent)), name, config
 
 
 def demo(out: Path) -> int:

@@ -24,33 +24,30 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 
 import scenerep
-from scenerep.agents.sac import NonFiniteLossError, SceneRepAgent, make_agent
-from scenerep.envs.scenario_env import ScenarioEnv
+from scenerep.agents.registry import IMAGE_AGENTS, build_agent, config_class
+from scenerep.agents.sac import NonFiniteLossError
+from scenerep.envs.scenario_env import ScenarioEnv, env_observation_space
 from scenerep.evaluation import git_commit
 from scenerep.scene.spaces import StateConfig
 from scenerep.training.checkpoint import load_checkpoint, save_checkpoint
-from scenerep.training.config import AgentConfig
+from scenerep.scene.raster import RasterConfig
 from scenerep.training.env_process import EnvProcess
-from scenerep.training.replay import ReplayBuffer
+from scenerep.training.learners import make_learner
 
 EPISODES_PER_SEED = 1_000_000
 WINDOW = 20  # episodes over which training success rates are measured (the paper's)
-LOSS_KEYS = ("loss_critic", "loss_actor", "loss_alpha", "loss_slt", "alpha", "entropy", "q_mean")
-PROGRESS_FIELDS = (
-    "step", "episodes", "success_rate", "collision_rate", "stagnation_rate", "off_route_rate",
-    *LOSS_KEYS, "steps_per_s", "wall_s",
-)
+RATE_FIELDS = ("step", "episodes", "success_rate", "collision_rate", "stagnation_rate", "off_route_rate")
 
 
 @dataclass
 class TrainConfig:
-    """One training run (the learner's own settings are in `AgentConfig`)."""
+    """One training run (the learner's own settings: `AgentConfig`, `PPOConfig`, `DTConfig`)."""
 
     agent: str = "scenerep"
     """Preset: scenerep, mst, mst-no-ego-routes, mst-no-routes, slt-no-routes."""
@@ -79,6 +76,8 @@ class TrainConfig:
     """Scene-state sizes (StateConfig fields)."""
     backend_kwargs: dict = field(default_factory=dict)
     """Extra backend settings (e.g. flow_scale)."""
+    raster: dict = field(default_factory=dict)
+    """Raster frames for image agents (RasterConfig fields); they get the defaults if empty."""
 
 
 def resolve_device(name: str) -> torch.device:
@@ -106,23 +105,24 @@ class Counters:
 
 
 class Trainer:
-    """Runs Algorithm 1 for one `TrainConfig` + `AgentConfig` into a run folder."""
+    """Runs one `TrainConfig` with the agent's config (Algorithm 1 for the SAC family,
+    rollouts and PPO epochs for `ppo`) into a run folder."""
 
-    def __init__(self, cfg: TrainConfig, agent_cfg: AgentConfig, out: Path,
+    def __init__(self, cfg: TrainConfig, agent_cfg: Any, out: Path,
                  resume: bool = False, progress: bool = True) -> None:
         self.cfg, self.agent_cfg, self.out = cfg, agent_cfg, Path(out)
         self.progress = progress
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.device = resolve_device(cfg.device)
+        if cfg.agent in IMAGE_AGENTS and not cfg.raster:
+            cfg.raster = asdict(RasterConfig())
         env_kwargs = dict(scenario=cfg.scenario, split="train", backend=cfg.backend, frame_skip=cfg.frame_skip,
-                          state=cfg.state, backend_kwargs=cfg.backend_kwargs)
+                          state=cfg.state, backend_kwargs=cfg.backend_kwargs, raster=cfg.raster or None)
         self.env: ScenarioEnv | EnvProcess = EnvProcess(**env_kwargs) if cfg.overlap else ScenarioEnv(**env_kwargs)
-        self.agent: SceneRepAgent = make_agent(cfg.agent, self.env.observation_space, agent_cfg,
-                                               self.device, seed=cfg.seed)
-        self.buffer = ReplayBuffer(self.env.observation_space, agent_cfg.buffer_size,
-                                   future_horizon=agent_cfg.slt_horizon, device=self.device, seed=cfg.seed + 2)
-        self.rng = np.random.default_rng(cfg.seed + 3)  # warm-up actions
+        self.learner = make_learner(cfg.agent, self.env.observation_space, agent_cfg, self.device, cfg.seed)
+        self.agent = self.learner.agent
+        self.progress_fields = (*RATE_FIELDS, *self.learner.loss_keys, "steps_per_s", "wall_s")
         self.counters = Counters()
         self.ckpt_dir = self.out / "checkpoints"
         has_last = (self.ckpt_dir / "last").exists() or (self.ckpt_dir / "last.old").exists()
@@ -162,7 +162,7 @@ class Trainer:
         new_file = not progress_path.exists() or c.step == 0
         if new_file:
             with open(progress_path, "w", newline="") as f:
-                csv.writer(f).writerow(PROGRESS_FIELDS)
+                csv.writer(f).writerow(self.progress_fields)
         bar = None
         if self.progress and sys.stderr.isatty():
             from tqdm import tqdm
@@ -177,8 +177,8 @@ class Trainer:
                 obs, info = self.env.reset(seed=cfg.seed * EPISODES_PER_SEED + c.episodes)
                 ep_return, outcome = 0.0, None
                 while c.step < cfg.steps:
-                    action = self._action(obs)
-                    update_now = c.step >= self.agent_cfg.warmup_steps and len(self.buffer) >= self.agent_cfg.batch_size
+                    action = self.learner.act(obs, c.step)
+                    update_now = self.learner.update_due(c.step)
                     if isinstance(self.env, EnvProcess) and update_now:
                         self.env.step_async(action)  # the simulator steps while the learner updates
                         losses = self._update(c.step)
@@ -187,7 +187,9 @@ class Trainer:
                         next_obs, r, term, trunc, info = self.env.step(action)
                         if update_now:
                             losses = self._update(c.step)
-                    self.buffer.add(obs, action, r, next_obs, term, trunc)
+                    stored = self._guard(c.step, self.learner.store, obs, action, r, next_obs, term, trunc)
+                    if stored:
+                        losses = stored
                     obs = next_obs
                     ep_return += r
                     c.step += 1
@@ -199,8 +201,9 @@ class Trainer:
                         t_last, step_last = now, c.step
                         c.wall_s = now - t_start
                         self._log(progress_path, writer, losses, sps)
-                        status = dict(sps=f"{sps:.1f}", succ=f"{self._rates()['success_rate']:.2f}",
-                                      alpha=f"{losses.get('alpha', self.agent.alpha):.3f}")
+                        status = dict(sps=f"{sps:.1f}", succ=f"{self._rates()['success_rate']:.2f}")
+                        if "alpha" in self.learner.loss_keys:
+                            status["alpha"] = f"{losses.get('alpha', self.agent.alpha):.3f}"
                         if bar is not None:
                             bar.set_postfix(status)
                         elif self.progress:  # not a terminal: one plain line per log row
@@ -235,14 +238,12 @@ class Trainer:
         """Stop the simulator (its worker process, with `overlap`)."""
         self.env.close()
 
-    def _action(self, obs) -> np.ndarray:
-        if self.counters.step < self.agent_cfg.warmup_steps:
-            return self.rng.uniform(-1.0, 1.0, 2).astype(np.float32)
-        return self.agent.act(obs, deterministic=False)
-
     def _update(self, step: int) -> dict[str, float]:
+        return self._guard(step, self.learner.update, step)
+
+    def _guard(self, step: int, fn, *args):
         try:
-            return self.agent.update(self.buffer.sample(self.agent_cfg.batch_size))
+            return fn(*args)
         except NonFiniteLossError as exc:
             raise RuntimeError(
                 f"training diverged at agent step {step}: {exc} (run: {self.out}); "
@@ -264,11 +265,11 @@ class Trainer:
         c = self.counters
         rates = self._rates()
         row = {"step": c.step, "episodes": c.episodes, **rates,
-               **{k: losses.get(k, math.nan) for k in LOSS_KEYS}, "steps_per_s": sps, "wall_s": c.wall_s}
-        if math.isnan(row["alpha"]):
+               **{k: losses.get(k, math.nan) for k in self.learner.loss_keys}, "steps_per_s": sps, "wall_s": c.wall_s}
+        if "alpha" in row and math.isnan(row["alpha"]):
             row["alpha"] = self.agent.alpha
         with open(path, "a", newline="") as f:
-            csv.writer(f).writerow([row[k] for k in PROGRESS_FIELDS])
+            csv.writer(f).writerow([row[k] for k in self.progress_fields])
         for k, v in row.items():
             if k not in ("step",) and not (isinstance(v, float) and math.isnan(v)):
                 writer.add_scalar(f"train/{k}", v, c.step)
@@ -289,37 +290,50 @@ class Trainer:
         self._write_dir("last", with_replay=True)
 
     def _write_dir(self, name: str, with_replay: bool) -> None:
-        """Write a checkpoint folder completely, then swap it in (never a half-written one)."""
-        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-        final, new, old = self.ckpt_dir / name, self.ckpt_dir / f"{name}.new", self.ckpt_dir / f"{name}.old"
-        shutil.rmtree(new, ignore_errors=True)
-        new.mkdir()
-        state = {
-            "agent": self.agent.state_dict(),
-            "rng": {"bit_generator": json.dumps(self.rng.bit_generator.state)},
-        }
         meta = {"counters": asdict(self.counters), "kind": name}
-        save_checkpoint(new / "agent.pt", state, config=self.full_config(), meta=meta)
-        if with_replay:
-            self.buffer.save(new / "replay")
-        if final.exists():
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(final, old)
-        os.replace(new, final)
-        shutil.rmtree(old, ignore_errors=True)
+        write_checkpoint_dir(self.ckpt_dir, name, self.learner.state_dict(), self.full_config(), meta,
+                             self.learner.save_data if with_replay else None)
 
     def _load_last(self) -> None:
-        d = self.ckpt_dir / "last"
-        if not d.exists():
-            d = self.ckpt_dir / "last.old"  # killed between the two renames
+        d = last_checkpoint_dir(self.ckpt_dir)
         ck = load_checkpoint(d / "agent.pt", map_location=self.device, restore_rng=True)
-        self.agent.load_state_dict(ck.state["agent"])
-        self.rng.bit_generator.state = json.loads(ck.state["rng"]["bit_generator"])
-        self.buffer = ReplayBuffer.load(d / "replay", device=self.device)
+        self.learner.load_state_dict(ck.state)
+        self.learner.load_data(d)
         self.counters = Counters(**ck.meta["counters"])
 
 
-def load_agent(run: Path, which: str = "best", device: str = "auto") -> tuple[SceneRepAgent, dict]:
+def write_checkpoint_dir(ckpt_dir: Path, name: str, state: dict, config: dict, meta: dict,
+                         save_data: Callable[[Path], None] | None = None) -> None:
+    """Write checkpoint folder `ckpt_dir/name` completely (agent.pt, then `save_data`'s
+    files), then swap it in: a reader never sees a half-written one, and a kill between
+    the two renames leaves `name.old`, which loading falls back to."""
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    final, new, old = ckpt_dir / name, ckpt_dir / f"{name}.new", ckpt_dir / f"{name}.old"
+    shutil.rmtree(new, ignore_errors=True)
+    new.mkdir()
+    save_checkpoint(new / "agent.pt", state, config=config, meta=meta)
+    if save_data is not None:
+        save_data(new)
+    if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(final, old)
+    os.replace(new, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def last_checkpoint_dir(ckpt_dir: Path) -> Path:
+    """`last`, or `last.old` if a run was killed between the two renames."""
+    d = ckpt_dir / "last"
+    return d if d.exists() else ckpt_dir / "last.old"
+
+
+def run_env_kwargs(config: dict) -> dict[str, Any]:
+    """The env settings a run was trained with (frame skip, state sizes, raster frames)."""
+    env = config["env"]
+    return {"frame_skip": env["frame_skip"], "state": env["state"], "raster": env.get("raster")}
+
+
+def load_agent(run: Path, which: str = "best", device: str = "auto") -> tuple[Any, dict]:
     """The agent of a run folder's `best` (or `last`) checkpoint, and the run's config."""
     run = Path(run)
     cfg_path = run / "config.json"
@@ -334,9 +348,13 @@ def load_agent(run: Path, which: str = "best", device: str = "auto") -> tuple[Sc
             raise ValueError(f"{run}: no '{which}' checkpoint (expected {d / 'agent.pt'})")
     dev = resolve_device(device)
     ck = load_checkpoint(d / "agent.pt", map_location=dev)
-    agent_cfg = AgentConfig.from_dict(config["agent"])
-    env_state = StateConfig(**config["env"]["state"])
-    agent = make_agent(config["train"]["agent"], env_state, agent_cfg, dev, seed=config["train"]["seed"])
+    name = config["train"]["agent"]
+    agent_cfg = config_class(name).from_dict(config["agent"])
+    env = config["env"]
+    raster = env.get("raster")
+    obs_space = env_observation_space(StateConfig(**env["state"]), RasterConfig(**raster) if raster else None)
+    agent = build_agent(name, obs_space, agent_cfg, dev, seed=config["train"]["seed"])
     agent.load_state_dict(ck.state["agent"])
-    config["checkpoint"] = {"which": d.name, **{k: ck.meta["counters"][k] for k in ("step", "episodes", "best_success")}}
+    config["checkpoint"] = {"which": d.name, **{k: ck.meta["counters"][k] for k in ("step", "episodes", "best_success")
+                                                if k in ck.meta["counters"]}}
     return agent, config

@@ -1,0 +1,183 @@
+"""How an agent learns from the interaction the `Trainer` drives: one small interface,
+two implementations, so every agent shares one loop, logging and checkpointing.
+
+- `OffPolicyLearner` (SAC family: scenerep, mst*, slt-no-routes, sac-lstm, drq): random
+  warm-up actions, a replay buffer, one update per agent step after warm-up (Algorithm 1).
+  The update may run while the simulator steps (`update_due` before the step).
+- `OnPolicyLearner` (ppo): stochastic actions from the start, a rollout of
+  `rollout_steps` transitions, then `epochs` of PPO updates on it; the rollout is saved
+  with the checkpoint so a resumed run continues it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from scenerep.training.replay import ReplayBuffer
+
+
+class Learner(Protocol):
+    """What the `Trainer` needs from an agent's learning procedure."""
+
+    agent: Any
+    loss_keys: tuple[str, ...]
+    """Columns of progress.csv after the outcome rates, in this order."""
+
+    def act(self, obs: dict[str, np.ndarray], step: int) -> np.ndarray:
+        """The training action at agent step `step`."""
+
+    def update_due(self, step: int) -> bool:
+        """Whether `update` runs at this step (before the transition is stored)."""
+
+    def update(self, step: int) -> dict[str, float]:
+        """One learning step; returns named losses and statistics."""
+
+    def store(self, obs, action, reward: float, next_obs, terminated: bool, truncated: bool) -> dict[str, float] | None:
+        """Record the transition; returns losses if storing triggered an update."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """Agent and learner state (weights_only-loadable)."""
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+    def save_data(self, directory: Path) -> None:
+        """Write the collected data (replay buffer or rollout) next to a checkpoint."""
+
+    def load_data(self, directory: Path) -> None: ...
+
+
+SAC_LOSS_KEYS = ("loss_critic", "loss_actor", "loss_alpha", "loss_slt", "alpha", "entropy", "q_mean")
+
+
+class OffPolicyLearner:
+    """Warm-up, replay buffer D with future windows, one update per step (Algorithm 1)."""
+
+    loss_keys = SAC_LOSS_KEYS
+
+    def __init__(self, agent, obs_space: gym.spaces.Dict, device: torch.device, seed: int) -> None:
+        cfg = agent.config
+        self.agent = agent
+        self.cfg = cfg
+        self.buffer = ReplayBuffer(obs_space, cfg.buffer_size, future_horizon=cfg.slt_horizon if agent.use_slt else 0,
+                                   device=device, seed=seed + 2)
+        self.rng = np.random.default_rng(seed + 3)  # warm-up actions
+
+    def act(self, obs, step: int) -> np.ndarray:
+        if step < self.cfg.warmup_steps:
+            return self.rng.uniform(-1.0, 1.0, 2).astype(np.float32)
+        return self.agent.act(obs, deterministic=False)
+
+    def update_due(self, step: int) -> bool:
+        return step >= self.cfg.warmup_steps and len(self.buffer) >= self.cfg.batch_size
+
+    def update(self, step: int) -> dict[str, float]:
+        return self.agent.update(self.buffer.sample(self.cfg.batch_size))
+
+    def store(self, obs, action, reward, next_obs, terminated, truncated) -> None:
+        self.buffer.add(obs, action, reward, next_obs, terminated, truncated)
+        return None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"agent": self.agent.state_dict(), "rng": {"bit_generator": json.dumps(self.rng.bit_generator.state)}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.rng.bit_generator.state = json.loads(state["rng"]["bit_generator"])
+
+    def save_data(self, directory: Path) -> None:
+        self.buffer.save(directory / "replay")
+
+    def load_data(self, directory: Path) -> None:
+        self.buffer = ReplayBuffer.load(directory / "replay", device=self.buffer.device)
+
+
+PPO_LOSS_KEYS = ("loss_policy", "loss_value", "entropy", "approx_kl", "clip_fraction", "explained_variance")
+
+
+class OnPolicyLearner:
+    """PPO: stochastic actions from step 0; every `rollout_steps` transitions, GAE and
+    `epochs` of clipped-surrogate updates, then the rollout starts afresh. A rollout runs
+    across episode ends (GAE never bootstraps across them)."""
+
+    loss_keys = PPO_LOSS_KEYS
+
+    def __init__(self, agent, obs_space: gym.spaces.Dict) -> None:
+        self.agent = agent
+        self.rollout = agent.new_rollout(obs_space)
+        self._pending: tuple[np.ndarray, float, float] | None = None
+
+    def act(self, obs, step: int) -> np.ndarray:
+        action, u, logp, value = self.agent.act_with_info(obs)
+        self._pending = (u, logp, value)
+        return action
+
+    def update_due(self, step: int) -> bool:
+        return False  # PPO updates once per rollout, from `store`
+
+    def update(self, step: int) -> dict[str, float]:
+        raise RuntimeError("PPO updates only when its rollout is full")
+
+    def store(self, obs, action, reward, next_obs, terminated, truncated) -> dict[str, float] | None:
+        if self._pending is None:
+            raise RuntimeError("store() without a preceding act()")
+        u, logp, value = self._pending
+        self._pending = None
+        next_value = self.agent.value(next_obs) if truncated and not terminated else None
+        self.rollout.add(obs, u, action, logp, value, reward, terminated, truncated, next_value)
+        if not self.rollout.full:
+            return None
+        last_value = 0.0 if (terminated or truncated) else self.agent.value(next_obs)
+        self.rollout.finish(last_value)
+        losses = self.agent.update(self.rollout)
+        self.rollout.reset()
+        return losses
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"agent": self.agent.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.agent.load_state_dict(state["agent"])
+
+    def save_data(self, directory: Path) -> None:
+        """The unfinished rollout (arrays and fill level), so a resumed run continues it."""
+        from scenerep.training.checkpoint import atomic_write
+
+        r = self.rollout
+        arrays = {f"obs/{k}": v for k, v in r.obs.items()}
+        arrays.update({name: getattr(r, name) for name in ROLLOUT_ARRAYS})
+        arrays["pos"] = np.array(r.pos)
+        directory.mkdir(parents=True, exist_ok=True)
+        atomic_write(directory / "rollout.npz", lambda f: np.savez(f, **arrays))
+
+    def load_data(self, directory: Path) -> None:
+        r = self.rollout
+        with np.load(directory / "rollout.npz", allow_pickle=False) as data:
+            for k, v in r.obs.items():
+                v[...] = data[f"obs/{k}"]
+            for name in ROLLOUT_ARRAYS:
+                getattr(r, name)[...] = data[name]
+            r.reset()
+            r.pos = int(data["pos"])
+
+
+ROLLOUT_ARRAYS = ("u", "actions", "logp", "values", "rewards", "terminated", "truncated", "next_values")
+
+
+def make_learner(agent_name: str, obs_space: gym.spaces.Dict, agent_cfg, device: torch.device, seed: int):
+    """The agent `agent_name` with its learner, for an env's observation space."""
+    from scenerep.agents.registry import build_agent
+
+    agent = build_agent(agent_name, obs_space, agent_cfg, device, seed)
+    if agent_name == "ppo":
+        from scenerep.scene.spaces import BEV
+
+        return OnPolicyLearner(agent, gym.spaces.Dict({BEV: obs_space[BEV]}))
+    if agent_name == "dt":
+        raise ValueError("agent 'dt' learns offline from a dataset: `scenerep train --agent dt --dataset FILE`")
+    return OffPolicyLearner(agent, obs_space, device, seed)
