@@ -9,9 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from scenerep.agents.registry import LEARNED
+from scenerep.agents.dt import DTPolicy, record_episode
+from scenerep.agents.registry import IMAGE_AGENTS, build_agent, default_config
+from scenerep.agents.sac import PRESETS
+from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.evaluation import evaluate
-from scenerep.training.config import AgentConfig
+from scenerep.scene.raster import RasterConfig
+from scenerep.training.dataset import EpisodeDataset
 from scenerep.training.runs import RunPolicy
 from scenerep.training.trainer import TrainConfig, Trainer
 
@@ -41,21 +45,66 @@ def random_success() -> float:
                     env_kwargs={"frame_skip": FRAME_SKIP})["success_rate"]
 
 
-def _trained_success(tmp_path, preset: str, lr: float) -> float:
+#: Per-baseline settings for this small task (their own defaults otherwise): DrQ with a
+#: batch of 32 and a narrower CNN so its image updates fit the CI budget; PPO with
+#: shorter rollouts.
+BASELINE = {
+    "drq": dict(LEARNER, batch_size=32, cnn_channels=(16, 32, 32, 64)),
+    "ppo": dict(rollout_steps=256, epochs=4, minibatch_size=64, lr=3e-4, entropy_coef=0.01),
+}
+STEPS_OF = {"ppo": 6000}
+
+
+def _trained_success(tmp_path, preset: str, lr: float | None = None) -> float:
     torch.manual_seed(0)
-    cfg = TrainConfig(agent=preset, scenario="overtake", steps=STEPS, seed=0, log_every=500, checkpoint_every=100,
+    steps = STEPS_OF.get(preset, STEPS)
+    cfg = TrainConfig(agent=preset, scenario="overtake", steps=steps, seed=0, log_every=500, checkpoint_every=100,
                       frame_skip=FRAME_SKIP)
-    trainer = Trainer(cfg, AgentConfig(**{**LEARNER, "lr": lr}), tmp_path / preset, progress=False)
+    overrides = dict(BASELINE.get(preset, {**LEARNER, "buffer_size": steps}))
+    if lr is not None:
+        overrides["lr"] = lr
+    trainer = Trainer(cfg, default_config(preset, **overrides), tmp_path / preset, progress=False)
     trainer.train()
     agent = trainer.agent
+    env_kwargs = {"frame_skip": FRAME_SKIP, "raster": RasterConfig() if preset in IMAGE_AGENTS else None}
     return evaluate(lambda env: RunPolicy(agent), "overtake", "test", EPISODES, progress=False,
-                    env_kwargs={"frame_skip": FRAME_SKIP})["success_rate"]
+                    env_kwargs=env_kwargs)["success_rate"]
 
 
-@pytest.mark.parametrize("preset", LEARNED)
+@pytest.mark.parametrize("preset", [*PRESETS, "ppo"])
 def test_preset_beats_random_by_margin(tmp_path, preset, random_success):
-    success = _trained_success(tmp_path, preset, LEARNER["lr"])
+    """Every agent trained online (Scene-Rep, its ablations, SAC-LSTM, DrQ, PPO)."""
+    success = _trained_success(tmp_path, preset)
     assert success >= random_success + MARGIN, (preset, success, random_success)
+
+
+def test_decision_transformer_learns_from_successful_episodes(random_success):
+    """DT on 40 successful overtakes (a scripted driver: full speed, pass on the left; in
+    the real pipeline `scenerep collect` records a trained agent) conditioned on return 1."""
+    env = ScenarioEnv("overtake", "train", frame_skip=FRAME_SKIP)
+    rng = np.random.default_rng(0)
+
+    def expert(obs):  # noisy, so the data covers more than one line
+        return np.clip(np.array([1.0, 0.8]) + rng.normal(0, 0.2, 2), -1, 1).astype(np.float32)
+
+    episodes = []
+    i = 0
+    while len(episodes) < 40:
+        ep, outcome = record_episode(env, expert, 10_000 + i)
+        i += 1
+        if outcome == "success":
+            episodes.append(ep)
+    env.close()
+    data = EpisodeDataset.from_episodes(episodes, {"scenario": "overtake"})
+    cfg = default_config("dt", warmup_steps=100, batch_size=32, context=10)
+    agent = build_agent("dt", ScenarioEnv("overtake", "test").observation_space, cfg, "cpu", 0)
+    g = np.random.default_rng(1)
+    for _ in range(600):
+        agent.update(data.sample_windows(cfg.batch_size, cfg.context, g))
+    agent.model.eval()
+    success = evaluate(lambda env: DTPolicy(agent), "overtake", "test", EPISODES, progress=False,
+                       env_kwargs={"frame_skip": FRAME_SKIP})["success_rate"]
+    assert success >= random_success + MARGIN, (success, random_success)
 
 
 def test_negative_control_without_learning_fails_the_margin(tmp_path, random_success):

@@ -76,9 +76,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         result = bench_env(args.scenario, args.backend, args.steps)
     else:
+        from scenerep.bench.baselines import bench_baselines
         from scenerep.bench.learner import bench_learner
 
         result = bench_learner(threads=args.threads)
+        if not args.scenerep_only:
+            print()
+            result = {"scenerep": result, "baselines": bench_baselines(threads=args.threads)}
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0
@@ -184,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=300, help="steps per scenario for `bench env`")
     b.add_argument("--threads", type=int, default=1,
                    help="torch threads for `bench learner` (1, as the trainer uses by default)")
+    b.add_argument("--scenerep-only", action="store_true",
+                   help="`bench learner`: skip the per-baseline rows (SAC-LSTM, DrQ, PPO, DT; about 2 min)")
     b.add_argument("--json", help="also write the numbers to this JSON file")
     b.set_defaults(func=cmd_bench)
 

@@ -149,7 +149,7 @@ class SceneRepAgent:
                 self.encoder = RecurrentSceneEncoder(state_cfg, width=cfg.width, hidden=cfg.lstm_hidden,
                                                      pos_scale=cfg.pos_scale, speed_scale=cfg.speed_scale)
             else:
-                self.encoder = ConvEncoder(int(image_channels), width=cfg.width)
+                self.encoder = ConvEncoder(int(image_channels), width=cfg.width, channels=cfg.cnn_channels)
             self.encoder.to(self.device)
             self.critic = DoubleQHead(cfg.width, ACTION_DIM, cfg.critic_hidden).to(self.device)
             self.actor = GaussianActor(

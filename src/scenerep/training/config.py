@@ -72,6 +72,8 @@ class AgentConfig:
     """drq: random-shift augmentation pad in pixels (DrQ's value)."""
     drq_views: int = 2
     """drq: augmented views K = M averaged in the TD target and the critic loss."""
+    cnn_channels: tuple[int, ...] = (16, 64, 128, 256)
+    """drq: channels of the 4 conv layers (strides 2, 2, 2, 1; authors' baseline 16/64/128/256)."""
     # --- speed ---
     bf16_autocast: bool = False
     """Run encoder and heads under CPU bfloat16 autocast (AMX); losses stay float32."""
@@ -88,6 +90,9 @@ class AgentConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         self.critic_hidden = tuple(self.critic_hidden)
         self.actor_hidden = tuple(self.actor_hidden)
+        self.cnn_channels = tuple(self.cnn_channels)
+        if len(self.cnn_channels) != 4 or min(self.cnn_channels) < 1:
+            raise ValueError(f"cnn_channels must be 4 positive channel counts, got {self.cnn_channels}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict (tuples become lists)."""
