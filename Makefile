@@ -13,9 +13,13 @@ $(PY):
 	$(PIP) install --quiet --upgrade pip
 
 # torch is pinned and installed first: an unpinned torch would pull a multi-GB CUDA build.
-$(STAMP): $(PY) pyproject.toml
+# The SMARTS extra (SUMO from the eclipse-sumo wheel) is installed so the tests cover the
+# smarts backend, with the versions frozen in constraints-smarts.txt; then a check says
+# which system libraries (apt-get) its headless sumo binary still lacks, if any.
+$(STAMP): $(PY) pyproject.toml constraints-smarts.txt
 	$(PIP) install --quiet torch==2.13.0
-	$(PIP) install --quiet -e '.[test]'
+	$(PIP) install --quiet -c constraints-smarts.txt -e '.[test,smarts]'
+	-$(PY) -m scenerep.backends.smarts.runtime
 	touch $(STAMP)
 
 install: $(STAMP)

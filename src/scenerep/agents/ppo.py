@@ -18,11 +18,12 @@ PPO: one CNN, both heads on its features). Choices, stated:
   A the GAE advantages, normalised over the whole rollout (not per minibatch) when
   `normalize_advantages`.
 * L_value = mean((V(s) - R)^2), UNCLIPPED MSE against the GAE returns R = A + V_old.
-* H = entropy of the PRE-tanh Gaussian, sum_j (log std_j + 0.5 log(2 pi e)). The
-  tanh-Gaussian's entropy has no closed form (H(u) + E[log(1 - tanh(u)^2)]); the
-  Gaussian one is exact, differentiable and noise-free, whereas -logp of the stored u
-  is a sample estimate under the OLD policy. It over-states the entropy of saturated
-  actions; `log_std_max` bounds how far the bonus can push std.
+* H = entropy of the SQUASHED policy, estimated per sample as -log pi(tanh(u')) with a
+  fresh reparameterised u' ~ N(mean, std) of the CURRENT policy (`squashed_entropy`).
+  The tanh-Gaussian's entropy has no closed form (H(u) + E[log(1 - tanh(u)^2)]). The
+  pre-tanh Gaussian's entropy (`gaussian_entropy`) was tried first: it rewards a larger
+  std without bound, and on `overtake` the std grew every update into saturated
+  bang-bang actions (deterministic success 0%).
 * The global gradient norm of all parameters is clipped to `grad_clip` before each step.
 
 The agent does not change the encoder's train/eval mode: use an encoder without dropout
@@ -64,7 +65,7 @@ class PPOConfig:
     clip: float = 0.2
     """Clip range epsilon of the probability ratio in the surrogate objective."""
     entropy_coef: float = 0.05
-    """Weight of the entropy bonus (entropy of the pre-tanh Gaussian)."""
+    """Weight of the entropy bonus (entropy of the squashed policy, estimated by one sample)."""
     value_coef: float = 0.5
     """Weight of the (unclipped MSE) value loss in the combined loss."""
     rollout_steps: int = 512
@@ -183,6 +184,17 @@ def _log_prob(mean_BA: Tensor, log_std_BA: Tensor, u_BA: Tensor) -> Tensor:
 def gaussian_entropy(log_std_BA: Tensor) -> Tensor:
     """Entropy of the pre-tanh diagonal Gaussian, sum_j (log std_j + 0.5 log(2 pi e)): [B, 1]."""
     return (log_std_BA + 0.5 + _HALF_LOG_2PI).sum(-1, keepdim=True)
+
+
+def squashed_entropy(mean_BA: Tensor, log_std_BA: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """One-sample reparameterised estimate of the entropy of the SQUASHED policy,
+    -log pi(tanh(u)), u ~ N(mean, std): [B, 1]. Unlike the pre-tanh Gaussian's entropy it
+    falls when actions saturate at +-1, so the bonus cannot buy entropy by inflating std
+    (measured on `overtake`: with the Gaussian's entropy the std grew every update and the
+    policy ended in bang-bang actions that never passed the slow car)."""
+    eps_BA = torch.randn(mean_BA.shape, generator=generator, device=mean_BA.device, dtype=mean_BA.dtype)
+    u_BA = mean_BA + log_std_BA.exp() * eps_BA
+    return -_log_prob(mean_BA, log_std_BA, u_BA)
 
 
 def sample_action(
@@ -372,7 +384,7 @@ class PPOLosses(NamedTuple):
 
     policy: Tensor  # clipped surrogate loss
     value: Tensor  # unweighted MSE (V - R)^2
-    entropy: Tensor  # mean pre-tanh Gaussian entropy (a bonus: subtracted)
+    entropy: Tensor  # mean one-sample entropy estimate of the squashed policy (a bonus: subtracted)
     total: Tensor  # policy + value_coef * value - entropy_coef * entropy
     stats: dict[str, Tensor]  # approx_kl, clip_fraction
 
@@ -500,7 +512,7 @@ class PPOAgent:
         adv_B = (batch.advantage - adv_mean) / adv_std
         loss_policy, ratio_B = clipped_surrogate(logp_B, batch.logp, adv_B, cfg.clip)
         loss_value = (self._value(h_BD) - batch.ret).pow(2).mean()
-        entropy = gaussian_entropy(log_std_BA).mean()
+        entropy = squashed_entropy(mean_BA, log_std_BA, self.generator).mean()
         total = loss_policy + cfg.value_coef * loss_value - cfg.entropy_coef * entropy
         with torch.no_grad():
             log_ratio = logp_B - batch.logp
@@ -590,6 +602,7 @@ __all__ = [
     "compute_gae",
     "explained_variance",
     "gaussian_entropy",
+    "squashed_entropy",
     "log_prob",
     "sample_action",
 ]

@@ -16,7 +16,9 @@ def make_backend(name: str, scenario: ScenarioSpec, split: str, **kwargs) -> Sim
         return HighwayBackend(scenario, split, **kwargs)
     if name == "smarts":
         try:
-            from scenerep.backends.smarts.backend import SmartsBackend  # type: ignore[import-not-found]
+            import smarts  # noqa: F401  (the optional extra)
+
+            from scenerep.backends.smarts.backend import SmartsBackend
         except ImportError as exc:
             raise ValueError(
                 "backend 'smarts' is not available here: install the extra with "

@@ -81,18 +81,22 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default=None, help="dt: episode dataset from `scenerep collect`")
     _add_dataclass_options(parser, TrainConfig, _MANUAL, "run")
     seen: set[str] = set()
-    for cls, who in _agent_config_classes().items():
+    classes = _agent_config_classes()
+    short = {cls: who.split(":")[0] for cls, who in classes.items()}
+    for cls, who in classes.items():
         group = parser.add_argument_group(f"{cls.__name__} ({who}; paper / original defaults)")
         docs, hints = field_docs(cls), typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):
             if f.name in seen:
                 continue
             seen.add(f.name)
-            defaults = [f"{_default(f)}"]
-            others = [f"{agent} {d[f.name]}" for agent, d in PRESET_DEFAULTS.items() if f.name in d]
-            if others:
-                defaults.append("; " + ", ".join(others))
-            _add_option(group, f.name, hints[f.name], f"{docs.get(f.name, '')} (default: {''.join(defaults)})")
+            defaults = [f"{short[cls]} {_default(f)}"]
+            for other in classes:  # the same option in another agent's config
+                match = [g for g in dataclasses.fields(other) if g.name == f.name] if other is not cls else []
+                if match:
+                    defaults.append(f"{short[other]} {_default(match[0])}")
+            defaults += [f"{agent} {d[f.name]}" for agent, d in PRESET_DEFAULTS.items() if f.name in d]
+            _add_option(group, f.name, hints[f.name], f"{docs.get(f.name, '')} (default: {'; '.join(defaults)})")
     for action in parser._actions:
         if action.dest == "agent":
             action.help = f"one of: {', '.join(LEARNED)} (default: scenerep)"
