@@ -7,6 +7,11 @@ Skipped where the optional extra is not installed (`pip install -c constraints-s
 
 from __future__ import annotations
 
+import csv
+import json
+import os
+import time
+
 import numpy as np
 import pytest
 
@@ -127,4 +132,153 @@ def test_fault_in_step_ends_episode_with_sim_error_and_env_recovers(monkeypatch)
         assert len(sumo_children()) == 1
     finally:
         env.close()
+    assert sumo_children() == []
+
+
+# ---------------------------------------------------------------- outcomes map
+def test_outcomes_collision_and_off_route_map_to_env_outcome_and_reward():
+    """Double merge, train episode 0. (1) The nearest car ahead on m_1 is stopped through
+    TraCI and the ego drives into it at full speed: SMARTS' collision event (with that car)
+    ends the episode as `collision`, reward -1. (2) Keeping the lane from `a` (which feeds
+    m_1, the lane that leads to exit d) at full speed leaves the target's viable lanes:
+    `off_route`, reward -1."""
+    env = ScenarioEnv("double_merge", split="train", backend="smarts")
+    full = np.array([1.0, 0.0], np.float32)
+    try:
+        env.reset(seed=0)
+        conn = env.backend._sumo[0]._traci_conn
+        ahead = [(conn.vehicle.getLanePosition(v), v) for v in conn.vehicle.getIDList()
+                 if conn.vehicle.getLaneID(v) == "m_1"]
+        assert ahead, "no car ahead on m_1 to stop"
+        blocker = min(ahead)[1]
+        conn.vehicle.setSpeedMode(blocker, 0)
+        conn.vehicle.setLaneChangeMode(blocker, 0)
+        conn.vehicle.setSpeed(blocker, 0.0)
+        for _ in range(150):
+            _, r, term, trunc, info = env.step(full)
+            if term or trunc:
+                break
+        assert info["outcome"] == "collision" and r == -1.0 and term and not trunc
+        assert blocker in {c.collidee_id for c in env.backend._obs.events.collisions}
+
+        env.reset(seed=0)
+        lanes = []
+        for _ in range(400):
+            _, r, term, trunc, info = env.step(full)
+            lanes.append(info["ego_lane"])
+            if term or trunc:
+                break
+        assert info["outcome"] == "off_route" and r == -1.0 and term and not trunc, (info["outcome"], lanes[-5:])
+        assert "m_1" in lanes and "m_0" not in lanes
+    finally:
+        env.close()
+    assert sumo_children() == []
+
+
+# ------------------------------------------------- same spaces as the highway backend
+def test_observation_space_and_observations_match_the_highway_backend():
+    smarts_env = ScenarioEnv("left_turn", split="test", backend="smarts")
+    highway_env = ScenarioEnv("left_turn", split="test", backend="highway")
+    try:
+        a, b = smarts_env.observation_space, highway_env.observation_space
+        assert set(a.spaces) == set(b.spaces)
+        for key in a.spaces:
+            assert a[key].shape == b[key].shape, key
+            assert a[key].dtype == b[key].dtype, key
+            assert type(a[key]) is type(b[key]), key
+        assert a == b
+        assert smarts_env.action_space == highway_env.action_space
+        obs_s, _ = smarts_env.reset(seed=1)
+        obs_h, _ = highway_env.reset(seed=1)
+        for _ in range(5):
+            obs_s, *_ = smarts_env.step(np.array([0.5, 0.0], np.float32))
+            obs_h, *_ = highway_env.step(np.array([0.5, 0.0], np.float32))
+        for obs in (obs_s, obs_h):
+            assert set(obs) == set(a.spaces)
+            assert a.contains(obs) and b.contains(obs)
+            for key, value in obs.items():
+                assert value.shape == a[key].shape and value.dtype == a[key].dtype, key
+    finally:
+        smarts_env.close()
+        highway_env.close()
+    assert sumo_children() == []
+
+
+# ------------------------------------------------------------ training smoke test
+def _live(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            stat = f.read()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2:].split()[0] != "Z"
+
+
+def _orphan_sumos() -> set[int]:
+    """Live sumo processes whose parent is init (or gone): what an unreaped backend leaves."""
+    out = set()
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1: stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()
+        if name.startswith("sumo") and fields[0] != "Z" and (int(fields[1]) == 1 or not _live(int(fields[1]))):
+            out.add(int(entry))
+    return out
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("overlap", [False, True], ids=["in_process", "overlap"])
+def test_train_smoke_and_evaluate_run(tmp_path, overlap):
+    """`scenerep train --backend smarts` (a few hundred steps on left_turn) writes a run whose
+    last checkpoint evaluates on SMARTS; with `overlap` the simulator runs in a worker
+    process, and its sumo (seen as the worker's child during training) is gone after close."""
+    from scenerep.cli import main
+    from scenerep.training.config import AgentConfig
+    from scenerep.training.trainer import TrainConfig, Trainer
+
+    orphans_before = _orphan_sumos()
+    cfg = TrainConfig(agent="scenerep", scenario="left_turn", backend="smarts", steps=200, frame_skip=3,
+                      log_every=100, checkpoint_every=1, overlap=overlap, threads=1)
+    run = tmp_path / "run"
+    trainer = Trainer(cfg, AgentConfig(warmup_steps=100, batch_size=8, buffer_size=400, width=16, heads=2), run,
+                      progress=False)
+    worker_sumos: set[int] = set()
+    if overlap:
+        worker = trainer.env._proc.pid
+        step_wait = trainer.env.step_wait
+
+        def watching_step_wait():
+            worker_sumos.update(sumo_children(worker))
+            return step_wait()
+
+        trainer.env.step_wait = watching_step_wait
+    c = trainer.train()
+    assert c.step == 200
+    rows = list(csv.DictReader(open(run / "progress.csv")))
+    assert [int(r["step"]) for r in rows] == [100, 200]
+    assert np.isfinite(float(rows[-1]["loss_critic"]))
+    assert (run / "checkpoints" / "last" / "agent.pt").exists()
+    assert json.loads((run / "config.json").read_text())["train"]["backend"] == "smarts"
+    if overlap:
+        assert worker_sumos, "never saw the worker's sumo"
+        assert not trainer.env._proc.is_alive()
+        deadline = time.monotonic() + 10
+        while any(_live(p) for p in worker_sumos) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(_live(p) for p in worker_sumos), "the worker's sumo outlived the trainer"
+    assert sumo_children() == []
+    assert _orphan_sumos() - orphans_before == set()
+
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--run", str(run), "--episodes", "1", "--checkpoint", "last", "--backend", "smarts",
+                 "--out", str(out)]) == 0
+    summary = json.loads((out / "eval.json").read_text())
+    assert summary["backend"] == "smarts" and summary["episodes"] == 1 and summary["scenario"] == "left_turn"
     assert sumo_children() == []

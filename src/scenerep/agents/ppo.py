@@ -79,7 +79,9 @@ class PPOConfig:
     latent_dim: int = 256
     """Hidden width of the policy and value heads (one hidden layer each) on the encoder latent."""
     encoder_width: int = 256
-    """Width of the CNN encoder's latent (its last conv layer has 256 channels)."""
+    """Width of the CNN encoder's latent."""
+    cnn_channels: tuple[int, ...] = (16, 64, 128, 256)
+    """Channels of the CNN's 4 conv layers (strides 2, 2, 2, 1; the same CNN as drq)."""
     log_std_min: float = -20.0
     """Lower clip of the policy's log standard deviation."""
     log_std_max: float = 2.0
@@ -88,6 +90,9 @@ class PPOConfig:
     """Normalise advantages to zero mean, unit std over the rollout before the epochs."""
 
     def __post_init__(self) -> None:
+        self.cnn_channels = tuple(self.cnn_channels)
+        if len(self.cnn_channels) != 4 or min(self.cnn_channels) < 1:
+            raise ValueError(f"cnn_channels must be 4 positive channel counts, got {self.cnn_channels}")
         for name in ("rollout_steps", "epochs", "minibatch_size", "latent_dim", "encoder_width"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -96,7 +101,7 @@ class PPOConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict."""
-        return dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PPOConfig:

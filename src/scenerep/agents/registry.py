@@ -57,7 +57,7 @@ def build_agent(name: str, obs_space: gym.spaces.Dict, config, device, seed: int
 
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            encoder = ConvEncoder(obs_space[BEV].shape[0], width=config.encoder_width)
+            encoder = ConvEncoder(obs_space[BEV].shape[0], width=config.encoder_width, channels=config.cnn_channels)
         return PPOAgent(encoder, config.encoder_width, config, device, seed, obs_space=image_space)
     if name == "dt":
         from scenerep.agents.dt import DTAgent
