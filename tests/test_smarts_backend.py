@@ -282,3 +282,24 @@ def test_train_smoke_and_evaluate_run(tmp_path, overlap):
     summary = json.loads((out / "eval.json").read_text())
     assert summary["backend"] == "smarts" and summary["episodes"] == 1 and summary["scenario"] == "left_turn"
     assert sumo_children() == []
+
+
+def test_traffic_cleared_at_entry_is_gone_from_smarts_physics_too():
+    """Double merge, train episode 4: a car close behind the ego at entry is removed. Removed
+    through TraCI alone it stayed in SMARTS' physics for one more step and hit the ego at
+    step 1 (8 of 50 RDM test episodes); torn down in SMARTS, there is no such collision."""
+    b = SmartsBackend(get_scenario("double_merge"), "train")
+    try:
+        b.reset(4)
+        social = b._env.smarts.vehicle_index.social_vehicle_ids()
+        ego = np.asarray(b._obs.ego_vehicle_state.position[:2])
+        near = [v for v in social
+                if np.hypot(*(np.asarray(b._env.smarts.vehicle_index.vehicle_position(v)[:2]) - ego)) < 8.0]
+        assert near == []
+        for _ in range(3):
+            b.act(10.0, 0)
+            b.step()
+            assert not b.ego_collided(), b._obs.events.collisions
+    finally:
+        b.close()
+    assert sumo_children() == []

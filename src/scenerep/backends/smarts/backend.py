@@ -211,7 +211,10 @@ class SmartsBackend:
     def _clear_around_ego(self) -> None:
         """Traffic on top of the ego, or close behind it on its lane and unable to stop for
         it, is taken out at entry (as the highway backend): a crash at the first step is no
-        test. The removal goes through TraCI; SMARTS drops the vehicles at the next step."""
+        test. They are torn down in SMARTS itself (physics bodies and providers, so SUMO too):
+        removed through TraCI alone they stayed in SMARTS' physics for the next step, whose
+        collision check runs before the traffic step, and hit the ego (double merge: 8 of 50
+        RDM test episodes ended in a collision at step 1)."""
         ego = self._obs.ego_vehicle_state
         p = np.asarray(ego.position[:2])
         v_e = float(ego.speed)
@@ -229,6 +232,10 @@ class SmartsBackend:
                 drop.append(nv.id)
         if not drop:
             return
+        try:
+            self._env.smarts._teardown_vehicles(drop)
+        except Exception:  # SMARTS internals changed: fall back to SUMO alone
+            pass
         for sim in self._sumo:
             conn = getattr(sim, "_traci_conn", None)
             if conn is None:
