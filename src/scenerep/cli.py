@@ -142,6 +142,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot(args: argparse.Namespace) -> int:
+    from scenerep.analysis.curves import plot_progress
+
+    from scenerep.analysis.curves import RATES
+
+    out = plot_progress([Path(r) for r in args.runs], Path(args.out), tuple(args.metric or RATES), args.smooth)
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from scenerep.training.runs import train_from_args
 
@@ -220,6 +230,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     c.add_argument("--out", required=True, help="dataset file (.npz)")
     c.set_defaults(func=cmd_collect)
+
+    pl = sub.add_parser("plot", help="training curves (success / collision / stagnation) of run folders, as PNG")
+    pl.add_argument("runs", nargs="+", help="run folders (with progress.csv)")
+    pl.add_argument("--metric", action="append", default=None,
+                    help="progress.csv column (repeatable; default: success, collision, stagnation rates)")
+    pl.add_argument("--smooth", type=int, default=5, help="moving average over this many log rows")
+    pl.add_argument("--out", required=True, help="PNG file")
+    pl.set_defaults(func=cmd_plot)
 
     d = sub.add_parser("demo", help="short training + test evaluation + a rendered episode")
     d.add_argument("--out", default="runs/demo")
