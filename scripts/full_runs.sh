@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The README's 100k-step runs, one after another, each resumed if its folder already holds
+# a checkpoint (so the queue can be restarted after any interruption):
+#   RUNS=/data/runs bash scripts/full_runs.sh "scenerep left_turn" "mst left_turn" "ppo left_turn"
+# Each job is "AGENT SCENARIO [SEED]"; runs go to $RUNS/SCENARIO/AGENT_fs3_sSEED, logs next to them.
+# Frame skip 3 (the authors' code; see the README), everything else the agent's defaults.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNS=${RUNS:-runs/full}
+SCENEREP=${SCENEREP:-.venv/bin/scenerep}
+for job in "$@"; do
+  read -r agent scenario seed <<< "$job"
+  seed=${seed:-0}
+  out=$RUNS/$scenario/${agent}_fs3_s$seed
+  mkdir -p "$RUNS/$scenario"
+  if [ -e "$out/checkpoints/last" ] || [ -e "$out/checkpoints/last.old" ]; then
+    "$SCENEREP" train --out "$out" --resume >> "$out.log" 2>&1
+  else
+    "$SCENEREP" train --agent "$agent" --scenario "$scenario" --seed "$seed" --frame-skip 3 \
+      --steps 100000 --out "$out" >> "$out.log" 2>&1
+  fi
+  "$SCENEREP" evaluate --run "$out" --split test --episodes 50 --out "$out/eval_test_best" >> "$out.log" 2>&1
+done
