@@ -15,7 +15,7 @@ from gymnasium.utils.env_checker import check_env
 from scenerep.agents.dt import record_episode
 from scenerep.agents.registry import build_agent, default_config
 from scenerep.agents.sac import make_agent
-from scenerep.bench.learner import fill_replay, random_scene
+from scenerep.bench.learner import random_scene
 from scenerep.cli import main
 from scenerep.envs.scenario_env import ScenarioEnv, env_observation_space
 from scenerep.models.recurrent import RecurrentSceneEncoder

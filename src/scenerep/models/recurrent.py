@@ -56,7 +56,6 @@ class RecurrentSceneEncoder(nn.Module):
         N, T = motion.shape[-3:-1]
         m_STF = motion_features(motion.reshape(-1, T, 5).float(), self.pos_scale, self.speed_scale)
         valid_ST = obs[MOTION_MASK].reshape(-1, T).bool()
-        S = m_STF.shape[0]
         lengths_S = valid_ST.sum(-1)
         # Move valid steps to the front (stable order), so packing skips the padding.
         order_ST = torch.argsort((~valid_ST).to(torch.int8), dim=-1, stable=True)

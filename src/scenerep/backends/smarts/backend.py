@@ -28,7 +28,6 @@ from __future__ import annotations
 import atexit
 import logging
 import math
-import os
 import shutil
 import tempfile
 import weakref
