@@ -31,6 +31,7 @@ from torch import Tensor
 from scenerep.agents.sac import ACTION_DIM, NonFiniteLossError
 from scenerep.models.decision_transformer import STATE_ENCODERS, DecisionTransformer
 from scenerep.scene.spaces import OBS_KEYS, StateConfig, observation_space
+from scenerep.training.config import DictConfig
 from scenerep.training.dataset import DTBatch, Episode, EpisodeDataset
 
 #: Episode index offset of the collector (disjoint from training's s * 1_000_000 + i).
@@ -38,7 +39,7 @@ COLLECT_EPISODE_OFFSET = 1_000_000_000
 
 
 @dataclass
-class DTConfig:
+class DTConfig(DictConfig):
     """Decision Transformer settings (the authors' baseline values as defaults)."""
 
     context: int = 20
@@ -83,18 +84,6 @@ class DTConfig:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by heads {self.heads}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> DTConfig:
-        """Inverse of `to_dict`; unknown keys raise so a stale config is noticed."""
-        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown DTConfig fields: {sorted(unknown)}")
-        return cls(**data)
-
 
 class DTAgent:
     """The Decision Transformer with its AdamW optimiser and warm-up schedule."""

@@ -21,9 +21,9 @@ PPO: one CNN, both heads on its features). Choices, stated:
 * H = entropy of the SQUASHED policy, estimated per sample as -log pi(tanh(u')) with a
   fresh reparameterised u' ~ N(mean, std) of the CURRENT policy (`squashed_entropy`).
   The tanh-Gaussian's entropy has no closed form (H(u) + E[log(1 - tanh(u)^2)]). The
-  pre-tanh Gaussian's entropy (`gaussian_entropy`) was tried first: it rewards a larger
-  std without bound, and on `overtake` the std grew every update into saturated
-  bang-bang actions (deterministic success 0%).
+  pre-tanh Gaussian's entropy, sum_j (log std_j + 0.5 log(2 pi e)), was tried first: it
+  rewards a larger std without bound, and on `overtake` the std grew every update into
+  saturated bang-bang actions (deterministic success 0%).
 * The global gradient norm of all parameters is clipped to `grad_clip` before each step.
 
 The agent does not change the encoder's train/eval mode: use an encoder without dropout
@@ -33,7 +33,6 @@ The encoder is used as given; seed its initialisation yourself (the heads are se
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -47,13 +46,14 @@ from torch import Tensor, nn
 
 from scenerep.agents.sac import NonFiniteLossError
 from scenerep.models.heads import GaussianActor
+from scenerep.training.config import DictConfig
 
 ACTION_DIM = 2
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 @dataclass
-class PPOConfig:
+class PPOConfig(DictConfig):
     """PPO (clipped surrogate, GAE) settings; defaults are the authors' baseline setup."""
 
     lr: float = 5e-4
@@ -98,19 +98,6 @@ class PPOConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 < self.clip < 1.0:
             raise ValueError(f"clip must be in (0, 1), got {self.clip}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> PPOConfig:
-        """Inverse of `to_dict`; unknown keys raise so a stale config is noticed."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown PPOConfig fields: {sorted(unknown)}")
-        return cls(**data)
 
 
 # ---------------------------------------------------------------------- advantages
@@ -184,11 +171,6 @@ def _log_prob(mean_BA: Tensor, log_std_BA: Tensor, u_BA: Tensor) -> Tensor:
     log_normal_BA = -0.5 * z_BA.pow(2) - log_std_BA - _HALF_LOG_2PI
     log_tanh_jac_BA = 2.0 * (math.log(2.0) - u_BA - F.softplus(-2.0 * u_BA))
     return (log_normal_BA - log_tanh_jac_BA).sum(-1, keepdim=True)
-
-
-def gaussian_entropy(log_std_BA: Tensor) -> Tensor:
-    """Entropy of the pre-tanh diagonal Gaussian, sum_j (log std_j + 0.5 log(2 pi e)): [B, 1]."""
-    return (log_std_BA + 0.5 + _HALF_LOG_2PI).sum(-1, keepdim=True)
 
 
 def squashed_entropy(mean_BA: Tensor, log_std_BA: Tensor, generator: torch.Generator | None = None) -> Tensor:
@@ -606,7 +588,6 @@ __all__ = [
     "clipped_surrogate",
     "compute_gae",
     "explained_variance",
-    "gaussian_entropy",
     "squashed_entropy",
     "log_prob",
     "sample_action",

@@ -9,11 +9,31 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
+
+C = TypeVar("C", bound="DictConfig")
+
+
+class DictConfig:
+    """JSON round trip shared by the agents' settings dataclasses (saved in config.json
+    and checkpoints): tuples become lists, and unknown keys raise so a stale config is
+    noticed."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict (tuples become lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}  # type: ignore[call-overload]
+
+    @classmethod
+    def from_dict(cls: type[C], data: dict[str, Any]) -> C:
+        """Inverse of `to_dict`; unknown keys raise so a stale config is noticed."""
+        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+        return cls(**data)
 
 
 @dataclass
-class AgentConfig:
+class AgentConfig(DictConfig):
     """SAC with the Scene-Rep Transformer: encoder, heads, SLT and optimisation settings."""
 
     # --- MST encoder (Section III-B) ---
@@ -94,18 +114,5 @@ class AgentConfig:
         if len(self.cnn_channels) != 4 or min(self.cnn_channels) < 1:
             raise ValueError(f"cnn_channels must be 4 positive channel counts, got {self.cnn_channels}")
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict (tuples become lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> AgentConfig:
-        """Inverse of `to_dict`; unknown keys raise so a stale config is noticed."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown AgentConfig fields: {sorted(unknown)}")
-        return cls(**data)
-
-
-__all__ = ["AgentConfig"]
+__all__ = ["AgentConfig", "DictConfig"]
