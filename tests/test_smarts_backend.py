@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import time
 
 import numpy as np
@@ -27,7 +26,7 @@ if missing_system_libraries():
 from scenerep.agents.registry import make_rule_based  # noqa: E402
 from scenerep.backends.base import SimError  # noqa: E402
 from scenerep.backends.smarts.backend import SmartsBackend  # noqa: E402
-from scenerep.backends.smarts.runtime import sumo_children  # noqa: E402
+from scenerep.backends.smarts.runtime import live_sumos, process_stat, sumo_children  # noqa: E402
 from scenerep.envs.scenario_env import ScenarioEnv  # noqa: E402
 from scenerep.scenarios.catalog import PAPER_SCENARIOS, get_scenario  # noqa: E402
 
@@ -207,30 +206,13 @@ def test_observation_space_and_observations_match_the_highway_backend():
 # ------------------------------------------------------------ training smoke test
 def _live(pid: int) -> bool:
     """The process exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            stat = f.read()
-    except OSError:
-        return False
-    return stat[stat.rindex(")") + 2:].split()[0] != "Z"
+    st = process_stat(pid)
+    return st is not None and st[1] != "Z"
 
 
 def _orphan_sumos() -> set[int]:
     """Live sumo processes whose parent is init (or gone): what an unreaped backend leaves."""
-    out = set()
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                stat = f.read()
-        except OSError:
-            continue
-        name = stat[stat.index("(") + 1: stat.rindex(")")]
-        fields = stat[stat.rindex(")") + 2:].split()
-        if name.startswith("sumo") and fields[0] != "Z" and (int(fields[1]) == 1 or not _live(int(fields[1]))):
-            out.add(int(entry))
-    return out
+    return {pid for pid, parent in live_sumos().items() if parent == 1 or not _live(parent)}
 
 
 @pytest.mark.timeout(240)

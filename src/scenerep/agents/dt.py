@@ -281,7 +281,7 @@ def collect_dataset(
     """
     from scenerep.envs.scenario_env import ScenarioEnv
     from scenerep.evaluation import git_commit
-    from scenerep.training.trainer import load_agent
+    from scenerep.training.trainer import load_agent, run_env_kwargs
 
     run = Path(run)
     agent, config = load_agent(run, "best", device)
@@ -289,10 +289,10 @@ def collect_dataset(
     scenario = scenario or env_cfg["scenario"]
     max_attempts = 20 * episodes_wanted if max_attempts is None else max_attempts
     fn = policy_fn if policy_fn is not None else (lambda obs: agent.act(obs, deterministic=False))
+    # The run's frame skip, state sizes and raster frames (an image agent as the source
+    # sees its frames), and its backend settings.
     env = ScenarioEnv(scenario=scenario, split=split, backend=env_cfg.get("backend", "highway"),
-                      frame_skip=env_cfg["frame_skip"], state=env_cfg["state"],
-                      backend_kwargs=env_cfg.get("backend_kwargs") or {},
-                      raster=env_cfg.get("raster"))  # an image agent (drq, ppo) as the source sees its frames
+                      backend_kwargs=env_cfg.get("backend_kwargs") or {}, **run_env_kwargs(config))
     kept: list[Episode] = []
     outcomes: dict[str, int] = {}
     attempts = 0

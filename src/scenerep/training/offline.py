@@ -29,7 +29,13 @@ from scenerep.evaluation import git_commit
 from scenerep.scene.spaces import StateConfig
 from scenerep.training.checkpoint import load_checkpoint
 from scenerep.training.dataset import EpisodeDataset
-from scenerep.training.trainer import TrainConfig, last_checkpoint_dir, resolve_device, write_checkpoint_dir
+from scenerep.training.trainer import (
+    TrainConfig,
+    check_run_folder,
+    last_checkpoint_dir,
+    resolve_device,
+    write_checkpoint_dir,
+)
 
 FIELDS = ("step", "loss_action", "lr", "steps_per_s", "wall_s")
 
@@ -49,11 +55,7 @@ def train_offline(train: TrainConfig, cfg: DTConfig, out: Path, dataset: str | P
     """Train `dt` for `train.steps` updates on `dataset` into run folder `out`."""
     out = Path(out)
     ckpt_dir = out / "checkpoints"
-    has_last = (ckpt_dir / "last").exists() or (ckpt_dir / "last.old").exists()
-    if resume and not has_last:
-        raise ValueError(f"--resume: no checkpoint in {ckpt_dir}; start without --resume")
-    if not resume and has_last:
-        raise ValueError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+    check_run_folder(out, resume)
     if resume:
         saved = json.loads((out / "config.json").read_text())
         dataset = dataset or saved["dataset"]["path"]

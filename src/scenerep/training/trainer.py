@@ -124,13 +124,9 @@ class Trainer:
         self.progress_fields = (*RATE_FIELDS, *self.learner.loss_keys, "steps_per_s", "wall_s")
         self.counters = Counters()
         self.ckpt_dir = self.out / "checkpoints"
-        has_last = (self.ckpt_dir / "last").exists() or (self.ckpt_dir / "last.old").exists()
-        if resume and has_last:
+        check_run_folder(self.out, resume)
+        if resume:
             self._load_last()
-        elif resume:
-            raise ValueError(f"--resume: no checkpoint in {self.ckpt_dir}; start without --resume")
-        elif has_last:
-            raise ValueError(f"{self.out} already holds a run; pass --resume to continue it, or choose another --out")
         self.out.mkdir(parents=True, exist_ok=True)
         self._write_config()
 
@@ -318,6 +314,16 @@ def write_checkpoint_dir(ckpt_dir: Path, name: str, state: dict, config: dict, m
         os.replace(final, old)
     os.replace(new, final)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def check_run_folder(out: Path, resume: bool) -> None:
+    """A fresh run needs a folder without a run in it; `--resume` needs one with a checkpoint."""
+    ckpt_dir = Path(out) / "checkpoints"
+    has_last = (ckpt_dir / "last").exists() or (ckpt_dir / "last.old").exists()
+    if resume and not has_last:
+        raise ValueError(f"--resume: no checkpoint in {ckpt_dir}; start without --resume")
+    if not resume and has_last:
+        raise ValueError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
 
 
 def last_checkpoint_dir(ckpt_dir: Path) -> Path:

@@ -77,25 +77,33 @@ def make_process_factory(started: list):
     return DeathPactSumoProcess
 
 
+def process_stat(pid: int) -> tuple[str, str, int] | None:
+    """(command name, state letter, parent pid) of a process from /proc, None if gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            stat = f.read()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()
+    return stat[stat.index("(") + 1: stat.rindex(")")], fields[0], int(fields[1])
+
+
+def live_sumos() -> dict[int, int]:
+    """Live (not zombie) sumo processes: pid -> parent pid, read from /proc (no psutil)."""
+    out = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            st = process_stat(int(entry))
+            if st is not None and st[0].startswith("sumo") and st[1] != "Z":
+                out[int(entry)] = st[2]
+    return out
+
+
 def sumo_children(pid: int | None = None) -> list[int]:
     """Pids of live (not zombie) sumo processes that are children of `pid` (default: this
-    process), read from /proc so it works without psutil."""
+    process)."""
     pid = os.getpid() if pid is None else pid
-    out = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                stat = f.read()
-        except OSError:
-            continue
-        name = stat[stat.index("(") + 1: stat.rindex(")")]
-        fields = stat[stat.rindex(")") + 2:].split()
-        state, ppid = fields[0], int(fields[1])
-        if ppid == pid and name.startswith("sumo") and state != "Z":
-            out.append(int(entry))
-    return out
+    return [child for child, parent in live_sumos().items() if parent == pid]
 
 
 def kill_procs(procs: list) -> None:
