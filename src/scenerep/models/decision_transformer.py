@@ -26,7 +26,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from scenerep.models.mst import MultiStageTransformer
+from scenerep.models.mst import MultiStageTransformer, motion_features, motion_scale, route_features
 from scenerep.scene.spaces import CANDIDATE_ROUTES, MOTION_HISTORY, MOTION_MASK, ROUTE_MASK, StateConfig
 
 STATE_ENCODERS = ("flat", "mst")
@@ -42,8 +42,7 @@ class FlatStateEncoder(nn.Module):
         motion = n1 * state_cfg.history_steps
         routes = n1 * state_cfg.num_routes * state_cfg.route_points
         self.in_dim = motion * 7 + routes * 5  # 6 features + mask / 4 features + mask
-        self.register_buffer("motion_scale", torch.tensor([1 / pos_scale] * 2 + [1 / speed_scale] * 2),
-                             persistent=False)
+        self.register_buffer("motion_scale", motion_scale(pos_scale, speed_scale), persistent=False)
         self.pos_scale = pos_scale
         self.mlp = nn.Sequential(nn.Linear(self.in_dim, hidden), nn.ReLU(), nn.Linear(hidden, width))
 
@@ -51,12 +50,10 @@ class FlatStateEncoder(nn.Module):
         m = obs[MOTION_HISTORY]
         lead = m.shape[:-3]
         mm = obs[MOTION_MASK].to(m.dtype)[..., None]
-        h = m[..., 4:5]
-        motion = torch.cat((m[..., :4] * self.motion_scale, torch.sin(h), torch.cos(h)), -1) * mm
+        motion = motion_features(m, self.motion_scale) * mm
         r = obs[CANDIDATE_ROUTES]
         rm = obs[ROUTE_MASK].to(r.dtype)[..., None]
-        rh = r[..., 2:3]
-        routes = torch.cat((r[..., :2] / self.pos_scale, torch.sin(rh), torch.cos(rh)), -1) * rm
+        routes = route_features(r, self.pos_scale) * rm
         x = torch.cat((motion.reshape(*lead, -1), mm.reshape(*lead, -1),
                        routes.reshape(*lead, -1), rm.reshape(*lead, -1)), -1)
         return self.mlp(x)

@@ -52,6 +52,24 @@ MOTION_FEATURES = 6  # x, y, vx, vy, sin(heading), cos(heading)
 ROUTE_FEATURES = 4  # x, y, sin(heading), cos(heading)
 
 
+def motion_scale(pos_scale: float, speed_scale: float) -> Tensor:
+    """Per-feature factors of (x, y, vx, vy): 1 / pos_scale, 1 / speed_scale."""
+    return torch.tensor([1 / pos_scale, 1 / pos_scale, 1 / speed_scale, 1 / speed_scale])
+
+
+def motion_features(motion_F5: Tensor, scale_4: Tensor) -> Tensor:
+    """(x, y, vx, vy, heading) [..., 5] -> (x, y, vx, vy scaled, sin, cos) [..., 6]: the
+    normalisation every encoder of the vector state applies inside the network."""
+    heading = motion_F5[..., 4:5]
+    return torch.cat((motion_F5[..., :4] * scale_4, torch.sin(heading), torch.cos(heading)), -1)
+
+
+def route_features(routes_F3: Tensor, pos_scale: float) -> Tensor:
+    """(x, y, heading) [..., 3] -> (x / pos_scale, y / pos_scale, sin, cos) [..., 4]."""
+    heading = routes_F3[..., 2:3]
+    return torch.cat((routes_F3[..., :2] * (1.0 / pos_scale), torch.sin(heading), torch.cos(heading)), -1)
+
+
 def _mlp(in_dim: int, width: int, leading_relu: bool = True) -> nn.Sequential:
     """ReLU on the attention output, then Linear-ReLU-Linear (the paper's MLP)."""
     layers = [nn.ReLU()] if leading_relu else []
@@ -194,11 +212,7 @@ class MultiStageTransformer(nn.Module):
         self.use_ego_routes = use_ego_routes and use_routes
         self.pos_scale = pos_scale
         self.speed_scale = speed_scale
-        self.register_buffer(
-            "motion_scale",
-            torch.tensor([1 / pos_scale, 1 / pos_scale, 1 / speed_scale, 1 / speed_scale]),
-            persistent=False,
-        )
+        self.register_buffer("motion_scale", motion_scale(pos_scale, speed_scale), persistent=False)
 
         # Level 1: dynamic level.
         self.motion_attention = TemporalAttention(MOTION_FEATURES, width, heads)
@@ -228,16 +242,10 @@ class MultiStageTransformer(nn.Module):
         return self.width
 
     def _motion_features(self, motion_BNTF: Tensor) -> Tensor:
-        heading = motion_BNTF[..., 4:5]
-        return torch.cat(
-            (motion_BNTF[..., :4] * self.motion_scale, torch.sin(heading), torch.cos(heading)), -1
-        )
+        return motion_features(motion_BNTF, self.motion_scale)
 
     def _route_features(self, routes_BRKPF: Tensor) -> Tensor:
-        heading = routes_BRKPF[..., 2:3]
-        return torch.cat(
-            (routes_BRKPF[..., :2] * (1.0 / self.pos_scale), torch.sin(heading), torch.cos(heading)), -1
-        )
+        return route_features(routes_BRKPF, self.pos_scale)
 
     def forward(
         self, obs: Mapping[str, Tensor], return_attention: bool = False

@@ -24,14 +24,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pack_padded_sequence
 
+from scenerep.models.mst import motion_features, motion_scale
 from scenerep.scene.spaces import CANDIDATE_ROUTES, MOTION_HISTORY, MOTION_MASK, ROUTE_MASK, StateConfig
-
-
-def motion_features(motion: Tensor, pos_scale: float, speed_scale: float) -> Tensor:
-    """(x, y, vx, vy, heading) -> (x/p, y/p, vx/v, vy/v, sin, cos)."""
-    x, y, vx, vy, psi = motion.unbind(-1)
-    return torch.stack((x / pos_scale, y / pos_scale, vx / speed_scale, vy / speed_scale,
-                        torch.sin(psi), torch.cos(psi)), -1)
 
 
 class RecurrentSceneEncoder(nn.Module):
@@ -42,7 +36,8 @@ class RecurrentSceneEncoder(nn.Module):
         super().__init__()
         self.state_cfg = state_cfg
         self.width = width
-        self.pos_scale, self.speed_scale = pos_scale, speed_scale
+        self.pos_scale = pos_scale
+        self.register_buffer("motion_scale", motion_scale(pos_scale, speed_scale), persistent=False)
         self.lstm = nn.LSTM(6, hidden, batch_first=True)
         self.type_embedding = nn.Embedding(2, hidden)  # 0 ego, 1 neighbour
         route_in = state_cfg.num_routes * state_cfg.route_points * 5  # x, y, sin, cos, valid
@@ -54,7 +49,7 @@ class RecurrentSceneEncoder(nn.Module):
         motion = obs[MOTION_HISTORY]
         lead = motion.shape[:-3]
         N, T = motion.shape[-3:-1]
-        m_STF = motion_features(motion.reshape(-1, T, 5).float(), self.pos_scale, self.speed_scale)
+        m_STF = motion_features(motion.reshape(-1, T, 5).float(), self.motion_scale)
         valid_ST = obs[MOTION_MASK].reshape(-1, T).bool()
         lengths_S = valid_ST.sum(-1)
         # Move valid steps to the front (stable order), so packing skips the padding.
