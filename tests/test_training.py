@@ -97,11 +97,14 @@ def test_nan_loss_stops_the_run_naming_step_and_loss(tmp_path):
 def test_cli_train_evaluate_and_errors(tmp_path, capsys):
     run = tmp_path / "cli"
     assert main(["train", "--agent", "mst", "--scenario", "overtake", "--steps", "60", "--warmup-steps", "30",
-                 "--batch-size", "8", "--buffer-size", "300", "--out", str(run), "--log-every", "30"]) == 0
+                 "--batch-size", "8", "--buffer-size", "300", "--out", str(run), "--log-every", "30",
+                 "--frame-skip", "2", "--flow-scale", "0.5"]) == 0
     assert main(["evaluate", "--run", str(run), "--checkpoint", "last", "--episodes", "2", "--out",
                  str(tmp_path / "ev")]) == 0
     summary = json.loads((tmp_path / "ev" / "eval.json").read_text())
     assert summary["agent"] == "mst" and summary["scenario"] == "overtake" and summary["episodes"] == 2
+    # evaluated on the env the run trained on: its frame skip and its traffic settings
+    assert summary["env"]["frame_skip"] == 2 and summary["env"]["backend_kwargs"] == {"flow_scale": 0.5}
     assert main(["train", "--agent", "mst", "--steps", "80", "--out", str(run), "--resume"]) == 0
     assert json.loads((run / "config.json").read_text())["train"]["steps"] == 80
     with pytest.raises(SystemExit):

@@ -153,6 +153,7 @@ def evaluate(
     env = ScenarioEnv(scenario=scenario, split=split, backend=backend,
                       render_mode="rgb_array" if render else None, **(env_kwargs or {}))
     policy = make_policy(env)
+    env_config = env.config()
     out = Path(out_dir) if out_dir is not None else None
     results: list[EpisodeResult] = []
     iterator = range(episodes)
@@ -170,6 +171,7 @@ def evaluate(
     env.close()
     meta = {"scenario": scenario, "backend": backend, "agent": agent_name, "split": split, "seed": seed}
     summary = summarise(results, meta)
+    summary["env"] = env_config  # frame skip, state sizes, backend settings: what was evaluated
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         with open(out / "episodes.csv", "w", newline="") as f:

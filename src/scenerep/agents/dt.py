@@ -292,7 +292,7 @@ def collect_dataset(
     # The run's frame skip, state sizes and raster frames (an image agent as the source
     # sees its frames), and its backend settings.
     env = ScenarioEnv(scenario=scenario, split=split, backend=env_cfg.get("backend", "highway"),
-                      backend_kwargs=env_cfg.get("backend_kwargs") or {}, **run_env_kwargs(config))
+                      **run_env_kwargs(config))
     kept: list[Episode] = []
     outcomes: dict[str, int] = {}
     attempts = 0

@@ -333,9 +333,11 @@ def last_checkpoint_dir(ckpt_dir: Path) -> Path:
 
 
 def run_env_kwargs(config: dict) -> dict[str, Any]:
-    """The env settings a run was trained with (frame skip, state sizes, raster frames)."""
+    """The env settings a run was trained with (frame skip, state sizes, raster frames and
+    backend settings such as `flow_scale`), so it is evaluated on the traffic it learned on."""
     env = config["env"]
-    return {"frame_skip": env["frame_skip"], "state": env["state"], "raster": env.get("raster")}
+    return {"frame_skip": env["frame_skip"], "state": env["state"], "raster": env.get("raster"),
+            "backend_kwargs": dict(env.get("backend_kwargs") or {})}
 
 
 def load_agent(run: Path, which: str = "best", device: str = "auto") -> tuple[Any, dict]:
