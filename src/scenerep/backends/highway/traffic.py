@@ -327,7 +327,10 @@ class JunctionRoad(Road):
             [3.0 * (1.0 - 0.6 * v.params.junction_impatience) if getattr(v, "params", None) else 3.0 for v in vs]
         )
         t_T = self.TIMES
-        fut_NT2 = pos_N2[:, None, :] + vel_N2[:, None, :] * t_T[None, :, None]
+        # Each car's future along its own route at constant speed (SUMO resolves conflicts
+        # on the lanes' real geometry; a straight-line guess off a curved lane, a ring or an
+        # exit arc, would "meet" cars on the lanes beside it).
+        fut_NT2 = np.stack([_route_prediction(v, t_T, p, u) for v, p, u in zip(vs, pos_N2, vel_N2)])
         near = np.hypot(*(pos_N2[:, None] - pos_N2[None]).transpose(2, 0, 1)) < 40.0
         np.fill_diagonal(near, False)
         ii, jj = np.nonzero(np.triu(near))
@@ -338,8 +341,8 @@ class JunctionRoad(Road):
         hit_P = ((d_PT < self.CONFLICT_RADIUS) & (t_T[None] <= hor_P[:, None])).any(axis=1)
         for i, j in zip(ii[hit_P], jj[hit_P]):
             a, b = vs[i], vs[j]
-            if a.lane_index[:2] == b.lane_index[:2] or _same_lane_chain(a, b):
-                continue  # car following handles vehicles on the same road
+            if a.lane_index[:2] == b.lane_index[:2] or _same_lane_chain(a, b) or _diverge(a, b):
+                continue  # car following handles vehicles on the same road or a fork of it
             if a is not self.ego and b is not self.ego and _parallel_join(a, b):
                 continue  # two roads joining side by side (the merge's entrances): no conflict
             yielder, foe = self._who_yields(a, b)
@@ -363,10 +366,51 @@ class JunctionRoad(Road):
         return (a, b) if a.front_distance_to(b) > b.front_distance_to(a) else (b, a)
 
 
+def _route_prediction(v, times_T: np.ndarray, pos_2: np.ndarray, vel_2: np.ndarray) -> np.ndarray:
+    """Positions [T, 2] of `v` driving on along its lane and then its route's next roads
+    at its current speed; straight on (constant velocity) past the end of what is known."""
+    net = v.road.network
+    try:
+        lane_index = v.lane_index
+        lane = net.get_lane(lane_index)
+        s0 = lane.local_coordinates(v.position)[0]
+    except (KeyError, AttributeError, TypeError):
+        return pos_2[None] + vel_2[None] * times_T[:, None]
+    chain = [(lane_index, lane)]
+    route = getattr(v, "route", None) or []
+    for _from, _to, _id in route:
+        last_index, last = chain[-1]
+        if _from != last_index[1] or _to not in net.graph.get(_from, {}):
+            continue  # a road already passed, or one not joined to the last
+        lanes = net.graph[_from][_to]
+        ids = [i for i in range(len(lanes)) if _connects(net, last_index, (_from, _to))
+               and np.linalg.norm(lanes[i].position(0, 0) - last.position(last.length, 0)) < 1.0]
+        i = ids[0] if ids else (_id if _id is not None and _id < len(lanes) else min(last_index[2], len(lanes) - 1))
+        chain.append(((_from, _to, i), lanes[i]))
+        if len(chain) >= 4:
+            break
+    d_T = s0 + max(v.speed, 0.0) * times_T
+    out = np.empty((len(times_T), 2))
+    k, offset = 0, 0.0
+    for t, d in enumerate(d_T):
+        while k < len(chain) - 1 and d - offset > chain[k][1].length:
+            offset += chain[k][1].length
+            k += 1
+        out[t] = chain[k][1].position(d - offset, 0.0)
+    return out
+
+
 def _same_lane_chain(a, b) -> bool:
     """Whether one vehicle's lane leads straight into the other's (a queue, not a conflict)."""
     la, lb = a.lane_index, b.lane_index
     return la[1] == lb[0] or lb[1] == la[0]
+
+
+def _diverge(a, b) -> bool:
+    """Whether the two vehicles' roads fork from one node (a roundabout exit and the ring
+    going on, the merge's two exits): their paths separate, so neither yields to the other
+    (before this, a car taking an exit stopped on it for a car going on round beside it)."""
+    return a.lane_index[0] == b.lane_index[0]
 
 
 def _parallel_join(a, b) -> bool:

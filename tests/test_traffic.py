@@ -1,0 +1,61 @@
+"""Junction behaviour of the highway backend's traffic: who yields to whom on the roundabout."""
+
+from __future__ import annotations
+
+import pytest
+
+from scenerep.backends.highway.traffic import TrafficVehicle
+from scenerep.envs.scenario_env import ScenarioEnv
+
+
+@pytest.fixture
+def roundabout():
+    """roundabout_b with no generated traffic: the test places every car itself."""
+    env = ScenarioEnv("roundabout_b", backend_kwargs={"flow_scale": 0.0})
+    env.reset(seed=1)
+    backend = env.backend
+    # Park the ego far from the west arm, where the cars below meet.
+    backend.road.vehicles = [backend.ego]
+    yield backend
+    env.close()
+
+
+def _car(backend, lane_index, s, speed, route_roads):
+    net = backend.layout.network
+    lane = net.get_lane(lane_index)
+    v = TrafficVehicle(backend.road, lane.position(s, 0.0), lane.heading_at(s), speed,
+                       target_lane_index=lane_index, enable_lane_change=False)
+    v.lane_index, v.lane = lane_index, lane
+    v.route = [lane_index] + [(a, b, None) for a, b in zip(route_roads[:-1], route_roads[1:])]
+    backend.road.vehicles.append(v)
+    return v
+
+
+def test_paths_that_meet_at_the_merge_are_a_conflict(roundabout):
+    """The positive control: a ring car and a car already moving through the entry arc
+    meet where the arc joins the ring; by SUMO's rule the ring car yields to the car that
+    is already in the junction."""
+    net = roundabout.layout.network
+    ring = ("x_west", "e_west", 0)
+    entry = ("f_west", "e_west", 0)
+    ring_car = _car(roundabout, ring, net.get_lane(ring).length - 12.0, 8.0, ["e_west", "x_south"])
+    entry_car = _car(roundabout, entry, net.get_lane(entry).length - 10.0, 7.0, ["e_west", "x_south"])
+    roundabout.road.enforce_road_rules()
+    assert ring_car.is_yielding and not entry_car.is_yielding
+
+
+def test_a_car_taking_an_exit_does_not_yield_to_cars_coming_in_on_that_arm(roundabout):
+    """An exit arc and the arm's incoming lane run side by side; a straight-line guess off
+    the curving exit would cross the incoming lane and stop the exiting car."""
+    exiting = _car(roundabout, ("x_west", "g_west", 0), 6.0, 8.0, ["g_west", "o_west"])
+    incoming = _car(roundabout, ("i_west", "f_west", 0), 15.0, 9.0, ["f_west", "e_west", "x_south"])
+    roundabout.road.enforce_road_rules()
+    assert not exiting.is_yielding and not incoming.is_yielding
+
+
+def test_cars_forking_apart_at_an_exit_do_not_yield_to_each_other(roundabout):
+    """At a fork (the exit and the ring going on) the paths separate: no conflict."""
+    exiting = _car(roundabout, ("x_west", "g_west", 0), 0.5, 8.0, ["g_west", "o_west"])
+    going_on = _car(roundabout, ("x_west", "e_west", 0), 0.3, 8.5, ["e_west", "x_south"])
+    roundabout.road.enforce_road_rules()
+    assert not exiting.is_yielding and not going_on.is_yielding
