@@ -12,7 +12,13 @@ import torch
 from scenerep.agents.dt import COLLECT_EPISODE_OFFSET, DTAgent, DTConfig, DTPolicy, collect_dataset
 from scenerep.models.decision_transformer import DecisionTransformer
 from scenerep.scene.spaces import (
-    CANDIDATE_ROUTES, MOTION_HISTORY, MOTION_MASK, OBS_KEYS, ROUTE_MASK, StateConfig, observation_space,
+    CANDIDATE_ROUTES,
+    MOTION_HISTORY,
+    MOTION_MASK,
+    OBS_KEYS,
+    ROUTE_MASK,
+    StateConfig,
+    observation_space,
 )
 from scenerep.training.config import AgentConfig
 from scenerep.training.dataset import Episode, EpisodeDataset
@@ -292,6 +298,41 @@ def test_collect_with_the_trained_agent(tiny_run, tmp_path):
     json.dumps(m)
     back = EpisodeDataset.load(out)
     assert back.meta == m and len(back) == len(ds) and back.num_steps == ds.num_steps
+
+
+def test_an_interrupted_collection_resumes_to_the_same_dataset(tiny_run, tmp_path, monkeypatch):
+    """Episodes so far are saved every `save_every` episodes; a resumed collection (the
+    action noise is seeded per episode) ends with exactly the uninterrupted one's data."""
+    from scenerep.agents import dt
+
+    whole = collect_dataset(tiny_run, 10, out=tmp_path / "whole.npz", max_attempts=4, device="cpu",
+                            progress=False, save_every=1)
+    assert not (tmp_path / "whole.npz.partial.npz").exists()  # removed once finished
+    real, calls = dt.record_episode, []
+
+    def dies_on_the_third(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    out = tmp_path / "cut.npz"
+    monkeypatch.setattr(dt, "record_episode", dies_on_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        collect_dataset(tiny_run, 10, out=out, max_attempts=4, device="cpu", progress=False, save_every=1)
+    monkeypatch.setattr(dt, "record_episode", real)
+    partial = tmp_path / "cut.npz.partial.npz"
+    assert EpisodeDataset.load(partial).meta["episodes_attempted"] == 2
+    with pytest.raises(ValueError, match="--resume"):
+        collect_dataset(tiny_run, 10, out=out, max_attempts=4, device="cpu", progress=False)
+    resumed = collect_dataset(tiny_run, 10, out=out, max_attempts=4, device="cpu", progress=False,
+                              resume=True, save_every=1)
+    assert resumed.meta["episodes_attempted"] == 4 and resumed.meta["outcomes"] == whole.meta["outcomes"]
+    assert resumed.num_steps == whole.num_steps and len(resumed) == len(whole)
+    np.testing.assert_array_equal(resumed.actions, whole.actions)
+    for k in OBS_KEYS:
+        np.testing.assert_array_equal(resumed.obs[k], whole.obs[k])
+    assert not partial.exists()
 
 
 def test_collector_stores_the_states_that_occurred(tiny_run, tmp_path):

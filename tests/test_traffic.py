@@ -44,11 +44,15 @@ def test_paths_that_meet_at_the_merge_are_a_conflict(roundabout):
     assert ring_car.is_yielding and not entry_car.is_yielding
 
 
-def test_a_car_taking_an_exit_does_not_yield_to_cars_coming_in_on_that_arm(roundabout):
+EXIT_AND_INCOMING = [(s_exit, s_in) for s_exit in (2.0, 6.0, 10.0) for s_in in (10.0, 15.0, 20.0)]
+
+
+@pytest.mark.parametrize("s_exit,s_in", EXIT_AND_INCOMING)
+def test_a_car_taking_an_exit_and_a_car_coming_in_on_that_arm_do_not_conflict(roundabout, s_exit, s_in):
     """An exit arc and the arm's incoming lane run side by side; a straight-line guess off
-    the curving exit would cross the incoming lane and stop the exiting car."""
-    exiting = _car(roundabout, ("x_west", "g_west", 0), 6.0, 8.0, ["g_west", "o_west"])
-    incoming = _car(roundabout, ("i_west", "f_west", 0), 15.0, 9.0, ["f_west", "e_west", "x_south"])
+    the curving exit crosses the incoming lane and stopped one of the two cars."""
+    exiting = _car(roundabout, ("x_west", "g_west", 0), s_exit, 8.0, ["g_west", "o_west"])
+    incoming = _car(roundabout, ("i_west", "f_west", 0), s_in, 9.0, ["f_west", "e_west", "x_south"])
     roundabout.road.enforce_road_rules()
     assert not exiting.is_yielding and not incoming.is_yielding
 
@@ -59,3 +63,25 @@ def test_cars_forking_apart_at_an_exit_do_not_yield_to_each_other(roundabout):
     going_on = _car(roundabout, ("x_west", "e_west", 0), 0.3, 8.5, ["e_west", "x_south"])
     roundabout.road.enforce_road_rules()
     assert not exiting.is_yielding and not going_on.is_yielding
+
+
+def test_the_straight_line_junction_model_keeps_the_earlier_traffic():
+    """`junctions="straight"` reproduces the traffic the README's left-turn runs trained on
+    (the exiting car stops for the arm's incoming car: the artefact the route model fixes)."""
+    stopped = 0
+    for s_exit, s_in in EXIT_AND_INCOMING:
+        env = ScenarioEnv("roundabout_b", backend_kwargs={"flow_scale": 0.0, "junctions": "straight"})
+        env.reset(seed=1)
+        backend = env.backend
+        backend.road.vehicles = [backend.ego]
+        exiting = _car(backend, ("x_west", "g_west", 0), s_exit, 8.0, ["g_west", "o_west"])
+        incoming = _car(backend, ("i_west", "f_west", 0), s_in, 9.0, ["f_west", "e_west", "x_south"])
+        backend.road.enforce_road_rules()
+        stopped += exiting.is_yielding or incoming.is_yielding
+        env.close()
+    assert stopped >= len(EXIT_AND_INCOMING) // 2
+
+
+def test_an_unknown_junction_model_is_named_with_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown junction model 'curvy'; valid: route, straight"):
+        ScenarioEnv("left_turn", backend_kwargs={"junctions": "curvy"})

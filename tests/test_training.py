@@ -98,13 +98,19 @@ def test_cli_train_evaluate_and_errors(tmp_path, capsys):
     run = tmp_path / "cli"
     assert main(["train", "--agent", "mst", "--scenario", "overtake", "--steps", "60", "--warmup-steps", "30",
                  "--batch-size", "8", "--buffer-size", "300", "--out", str(run), "--log-every", "30",
-                 "--frame-skip", "2", "--flow-scale", "0.5"]) == 0
+                 "--frame-skip", "2", "--flow-scale", "0.5", "--junctions", "straight"]) == 0
     assert main(["evaluate", "--run", str(run), "--checkpoint", "last", "--episodes", "2", "--out",
                  str(tmp_path / "ev")]) == 0
     summary = json.loads((tmp_path / "ev" / "eval.json").read_text())
     assert summary["agent"] == "mst" and summary["scenario"] == "overtake" and summary["episodes"] == 2
     # evaluated on the env the run trained on: its frame skip and its traffic settings
-    assert summary["env"]["frame_skip"] == 2 and summary["env"]["backend_kwargs"] == {"flow_scale": 0.5}
+    assert summary["env"]["frame_skip"] == 2
+    assert summary["env"]["backend_kwargs"] == {"flow_scale": 0.5, "junctions": "straight"}
+    # an option given to evaluate overrides the run's setting
+    assert main(["evaluate", "--run", str(run), "--checkpoint", "last", "--episodes", "1", "--junctions", "route",
+                 "--out", str(tmp_path / "ev2")]) == 0
+    again = json.loads((tmp_path / "ev2" / "eval.json").read_text())
+    assert again["env"]["backend_kwargs"] == {"flow_scale": 0.5, "junctions": "route"}
     assert main(["train", "--agent", "mst", "--steps", "80", "--out", str(run), "--resume"]) == 0
     assert json.loads((run / "config.json").read_text())["train"]["steps"] == 80
     with pytest.raises(SystemExit):

@@ -37,6 +37,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from scenerep.evaluation import evaluate, format_table
+    from scenerep.training.runs import backend_kwargs_from_args
 
     env_kwargs = {"frame_skip": args.frame_skip}
     if args.run is not None:
@@ -48,6 +49,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from scenerep.training.trainer import run_env_kwargs
 
         env_kwargs = run_env_kwargs(run_cfg)
+        env_kwargs["backend_kwargs"].update(backend_kwargs_from_args(args))
     else:
         if args.agent is None:
             print("error: give --agent NAME (rule-based) or --run RUN (a trained agent)", file=sys.stderr)
@@ -57,6 +59,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         agent_name = args.agent
         scenario = args.scenario or "left_turn"
         backend = args.backend or "highway"
+        env_kwargs["backend_kwargs"] = backend_kwargs_from_args(args)
 
         def make_policy(env):
             return make_rule_based(agent_name, env)
@@ -136,16 +139,14 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from scenerep.agents.dt import collect_dataset
 
     ds = collect_dataset(Path(args.run), args.episodes, out=Path(args.out), max_attempts=args.max_attempts,
-                         split=args.split, device=args.device)
+                         split=args.split, device=args.device, resume=args.resume)
     print(f"kept {len(ds)} successful episodes ({ds.num_steps} steps) in {args.out}; "
           f"attempted {ds.meta.get('episodes_attempted')}")
     return 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from scenerep.analysis.curves import plot_progress
-
-    from scenerep.analysis.curves import RATES
+    from scenerep.analysis.curves import RATES, plot_progress
 
     out = plot_progress([Path(r) for r in args.runs], Path(args.out), tuple(args.metric or RATES), args.smooth)
     print(f"wrote {out}")
@@ -171,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("scenarios", help="list the scenarios and backends")
     s.set_defaults(func=cmd_scenarios)
 
+    from scenerep.training.runs import add_junctions_argument, add_train_arguments
+
     e = sub.add_parser("evaluate", help="evaluate an agent on a scenario split")
     e.add_argument("--agent", type=_agent, help="a rule-based agent (rdm, careful)")
     e.add_argument("--run", help="a training run folder: evaluates its best checkpoint")
@@ -182,6 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="seed of the agent's own randomness")
     e.add_argument("--frame-skip", type=int, default=1, help="simulation steps per decision")
     e.add_argument("--render", type=int, default=0, metavar="N", help="write N episode videos (GIF)")
+    e.add_argument("--flow-scale", type=float, default=None, help="multiply the scenario's traffic flows "
+                   "(default: 1, or the run's)")
+    add_junctions_argument(e)
     e.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     e.add_argument("--out", help="folder for eval.json, episodes.csv, trajectories/, videos/")
     e.set_defaults(func=cmd_evaluate)
@@ -202,8 +208,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="`bench learner`: skip the per-baseline rows (SAC-LSTM, DrQ, PPO, DT; about 2 min)")
     b.add_argument("--json", help="also write the numbers to this JSON file")
     b.set_defaults(func=cmd_bench)
-
-    from scenerep.training.runs import add_train_arguments
 
     t = sub.add_parser("train", help="train a learned agent (Algorithm 1)")
     add_train_arguments(t)
@@ -229,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--split", default="train", choices=SPLITS)
     c.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     c.add_argument("--out", required=True, help="dataset file (.npz)")
+    c.add_argument("--resume", action="store_true", help="continue the unfinished collection in OUT.partial.npz")
     c.set_defaults(func=cmd_collect)
 
     pl = sub.add_parser("plot", help="training curves (success / collision / stagnation) of run folders, as PNG")

@@ -269,6 +269,8 @@ def collect_dataset(
     device: str = "auto",
     progress: bool = True,
     policy_fn: Callable[[dict[str, np.ndarray]], np.ndarray] | None = None,
+    resume: bool = False,
+    save_every: int = 20,
 ) -> EpisodeDataset:
     """Successful episodes of a trained run's stochastic policy, saved to `out` (unless None).
 
@@ -278,7 +280,14 @@ def collect_dataset(
     and backend settings, over episodes COLLECT_EPISODE_OFFSET + i, i = 0, 1, .... Stops
     when `episodes_wanted` successes are kept or after `max_attempts` episodes (None:
     20 x episodes_wanted). The meta records the source run and the success ratio.
+
+    Long collections are resumable: every `save_every` episodes the episodes so far go to
+    `<out>.partial.npz` (atomically); `resume=True` continues from there. The policy's
+    random actions are seeded by the episode index, so a resumed collection keeps exactly
+    the episodes an uninterrupted one would.
     """
+    import torch
+
     from scenerep.envs.scenario_env import ScenarioEnv
     from scenerep.evaluation import git_commit
     from scenerep.training.trainer import load_agent, run_env_kwargs
@@ -296,6 +305,48 @@ def collect_dataset(
     kept: list[Episode] = []
     outcomes: dict[str, int] = {}
     attempts = 0
+    wall_before = 0.0
+    partial = Path(str(out) + ".partial.npz") if out is not None else None
+    if partial is not None and partial.exists():
+        if not resume:
+            env.close()
+            raise ValueError(f"{partial} holds an unfinished collection: pass --resume to continue it, "
+                             f"or delete it to start again")
+        done = EpisodeDataset.load(partial)
+        if done.meta.get("source_run") != str(run.resolve()) or done.meta.get("scenario") != scenario:
+            env.close()
+            raise ValueError(f"{partial} was collected from {done.meta.get('source_run')} on "
+                             f"{done.meta.get('scenario')}, not {run.resolve()} on {scenario}")
+        kept = list(done.episodes())
+        outcomes = dict(done.meta["outcomes"])
+        attempts = int(done.meta["episodes_attempted"])
+        wall_before = float(done.meta.get("wall_s", 0.0))
+
+    def meta() -> dict:
+        """The dataset's record of where its episodes came from (so far)."""
+        return {
+            "source_run": str(run.resolve()),
+            "source_git_commit": config.get("git_commit"),
+            "source_checkpoint": config.get("checkpoint"),
+            "collector_git_commit": git_commit(),
+            "agent": config["train"]["agent"],
+            "policy": "stochastic" if policy_fn is None else "custom policy_fn",
+            "stochastic": policy_fn is None,
+            "scenario": scenario,
+            "split": split,
+            "frame_skip": env_cfg["frame_skip"],
+            "state": env_cfg["state"],
+            "episode_index_offset": COLLECT_EPISODE_OFFSET,
+            "episodes_wanted": episodes_wanted,
+            "episodes_attempted": attempts,
+            "episodes_kept": len(kept),
+            "success_ratio": len(kept) / attempts if attempts else 0.0,
+            "outcomes": outcomes,
+            "wall_s": wall_before + time.perf_counter() - t0,
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+
+    obs_space = observation_space(env.state_cfg)  # the DT sees the vector state only
     t0 = time.perf_counter()
     bar = None
     if progress and sys.stderr.isatty():
@@ -304,6 +355,10 @@ def collect_dataset(
         bar = tqdm(total=episodes_wanted, unit="episode", desc=f"collect {scenario}", dynamic_ncols=True)
     try:
         while len(kept) < episodes_wanted and attempts < max_attempts:
+            # This episode's action noise depends on its index only (exact resume).
+            torch.manual_seed(COLLECT_EPISODE_OFFSET + attempts)
+            if isinstance(getattr(agent, "generator", None), torch.Generator):
+                agent.generator.manual_seed(COLLECT_EPISODE_OFFSET + attempts)
             episode, outcome = record_episode(env, fn, COLLECT_EPISODE_OFFSET + attempts)
             attempts += 1
             outcomes[outcome] = outcomes.get(outcome, 0) + 1
@@ -315,35 +370,17 @@ def collect_dataset(
                 bar.set_postfix(attempts=attempts, success=f"{len(kept) / attempts:.2f}")
             elif progress and attempts % 10 == 0:
                 print(f"collect: {attempts} episodes, {len(kept)}/{episodes_wanted} kept", flush=True)
-        obs_space = observation_space(env.state_cfg)  # the DT sees the vector state only
+            if partial is not None and attempts % save_every == 0:
+                EpisodeDataset.from_episodes(kept, meta(), obs_space).save(partial)
     finally:
         env.close()
         if bar is not None:
             bar.close()
-    meta = {
-        "source_run": str(run.resolve()),
-        "source_git_commit": config.get("git_commit"),
-        "source_checkpoint": config.get("checkpoint"),
-        "collector_git_commit": git_commit(),
-        "agent": config["train"]["agent"],
-        "policy": "stochastic" if policy_fn is None else "custom policy_fn",
-        "stochastic": policy_fn is None,
-        "scenario": scenario,
-        "split": split,
-        "frame_skip": env_cfg["frame_skip"],
-        "state": env_cfg["state"],
-        "episode_index_offset": COLLECT_EPISODE_OFFSET,
-        "episodes_wanted": episodes_wanted,
-        "episodes_attempted": attempts,
-        "episodes_kept": len(kept),
-        "success_ratio": len(kept) / attempts if attempts else 0.0,
-        "outcomes": outcomes,
-        "wall_s": time.perf_counter() - t0,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-    }
-    dataset = EpisodeDataset.from_episodes(kept, meta, obs_space=obs_space)
+    dataset = EpisodeDataset.from_episodes(kept, meta(), obs_space=obs_space)
     if out is not None:
         dataset.save(out)
+        if partial is not None and partial.exists():
+            partial.unlink()
     return dataset
 
 

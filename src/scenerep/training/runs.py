@@ -67,6 +67,23 @@ def _agent_config_classes() -> dict[str, type]:
             DTConfig: "dt"}
 
 
+def add_junctions_argument(parser: argparse.ArgumentParser) -> None:
+    """`--junctions`: the highway backend's junction model (see `JunctionRoad`)."""
+    parser.add_argument("--junctions", choices=("route", "straight"), default=None,
+                        help="highway traffic's junction rule: route (default) or straight (the traffic "
+                             "before commit c49fb41, to reproduce the runs made on it)")
+
+
+def backend_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """Backend settings given on the command line (only those given)."""
+    kw: dict[str, Any] = {}
+    if getattr(args, "flow_scale", None) is not None:
+        kw["flow_scale"] = args.flow_scale
+    if getattr(args, "junctions", None) is not None:
+        kw["junctions"] = args.junctions
+    return kw
+
+
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """`scenerep train` options: every TrainConfig field and every field of the agents'
     configs (AgentConfig, PPOConfig, DTConfig), plus a few more. A field several agents
@@ -78,6 +95,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run folder (config.json, progress.csv, checkpoints/)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--flow-scale", type=float, default=None, help="multiply the scenario's traffic flows")
+    add_junctions_argument(parser)
     parser.add_argument("--dataset", default=None, help="dt: episode dataset from `scenerep collect`")
     _add_dataclass_options(parser, TrainConfig, _MANUAL, "run")
     seen: set[str] = set()
@@ -112,8 +130,9 @@ def configs_from_args(args: argparse.Namespace) -> tuple[TrainConfig, Any]:
 
     train_kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                 if f.name not in _MANUAL and getattr(args, f.name, None) is not None}
-    if args.flow_scale is not None:
-        train_kw["backend_kwargs"] = {"flow_scale": args.flow_scale}
+    backend_kw = backend_kwargs_from_args(args)
+    if backend_kw:
+        train_kw["backend_kwargs"] = backend_kw
     train = TrainConfig(**train_kw)
     if train.agent not in LEARNED:
         raise ValueError(f"unknown learned agent {train.agent!r}; valid: {', '.join(LEARNED)}")

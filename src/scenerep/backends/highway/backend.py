@@ -133,7 +133,10 @@ class HighwayBackend:
     name = "highway"
     dt = SIM_DT
 
-    def __init__(self, scenario: ScenarioSpec, split: str, flow_scale: float = 1.0):
+    def __init__(self, scenario: ScenarioSpec, split: str, flow_scale: float = 1.0, junctions: str = "route"):
+        if junctions not in JunctionRoad.JUNCTION_MODELS:
+            raise ValueError(f"unknown junction model {junctions!r}; valid: {', '.join(JunctionRoad.JUNCTION_MODELS)}")
+        self.junctions = junctions
         self.scenario = scenario
         self.split = split
         self.drivers = scenario.splits[split].drivers
@@ -167,7 +170,7 @@ class HighwayBackend:
         rng = np.random.default_rng(seed)
         self.rng = rng
         self.road = JunctionRoad(self.layout.network, np.random.RandomState(seed % (2**32)), rng,
-                                 self.layout.junction_roads)
+                                 self.layout.junction_roads, self.junctions)
         self.driver_types = DriverParams.sample_types(self.drivers, rng)
         self._arrival = [rng.exponential(3600.0 / f.rate) if f.rate > 0 else np.inf for f in self.layout.flows]
         self._ids: dict[int, int] = {}

@@ -283,12 +283,18 @@ class JunctionRoad(Road):
     """
 
     REGULATION_PERIOD = 5  # simulation steps (0.5 s at 10 Hz)
+    JUNCTION_MODELS = ("route", "straight")
+    """How futures are predicted: along each car's route (the default), or as straight lines
+    with no fork rule (the traffic before commit c49fb41, kept to reproduce its results)."""
     TIMES = np.arange(0.25, 3.01, 0.25)
     CONFLICT_RADIUS = 3.0  # m: below a lane width, so cars on parallel or opposite lanes never "conflict"
 
     def __init__(self, network, np_random, rng: np.random.Generator,
-                 junction_roads: frozenset[tuple[str, str]] = frozenset()):
+                 junction_roads: frozenset[tuple[str, str]] = frozenset(), junctions: str = "route"):
         super().__init__(network=network, vehicles=[], np_random=np_random, record_history=False)
+        if junctions not in self.JUNCTION_MODELS:
+            raise ValueError(f"unknown junction model {junctions!r}; valid: {', '.join(self.JUNCTION_MODELS)}")
+        self.junctions = junctions
         self.rng = rng
         self.junction_roads = junction_roads
         self.ego = None
@@ -330,7 +336,11 @@ class JunctionRoad(Road):
         # Each car's future along its own route at constant speed (SUMO resolves conflicts
         # on the lanes' real geometry; a straight-line guess off a curved lane, a ring or an
         # exit arc, would "meet" cars on the lanes beside it).
-        fut_NT2 = np.stack([_route_prediction(v, t_T, p, u) for v, p, u in zip(vs, pos_N2, vel_N2)])
+        if self.junctions == "route":
+            fut_NT2 = np.stack([_route_prediction(v, t_T, p, u) for v, p, u in zip(vs, pos_N2, vel_N2)])
+        else:
+            fut_NT2 = pos_N2[:, None, :] + vel_N2[:, None, :] * t_T[None, :, None]
+        forks = self.junctions == "route"
         near = np.hypot(*(pos_N2[:, None] - pos_N2[None]).transpose(2, 0, 1)) < 40.0
         np.fill_diagonal(near, False)
         ii, jj = np.nonzero(np.triu(near))
@@ -341,7 +351,7 @@ class JunctionRoad(Road):
         hit_P = ((d_PT < self.CONFLICT_RADIUS) & (t_T[None] <= hor_P[:, None])).any(axis=1)
         for i, j in zip(ii[hit_P], jj[hit_P]):
             a, b = vs[i], vs[j]
-            if a.lane_index[:2] == b.lane_index[:2] or _same_lane_chain(a, b) or _diverge(a, b):
+            if a.lane_index[:2] == b.lane_index[:2] or _same_lane_chain(a, b) or (forks and _diverge(a, b)):
                 continue  # car following handles vehicles on the same road or a fork of it
             if a is not self.ego and b is not self.ego and _parallel_join(a, b):
                 continue  # two roads joining side by side (the merge's entrances): no conflict
