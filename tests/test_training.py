@@ -111,6 +111,12 @@ def test_cli_train_evaluate_and_errors(tmp_path, capsys):
                  "--out", str(tmp_path / "ev2")]) == 0
     again = json.loads((tmp_path / "ev2" / "eval.json").read_text())
     assert again["env"]["backend_kwargs"] == {"flow_scale": 0.5, "junctions": "route"}
+    assert main(["evaluate", "--run", str(run), "--n-neighbours", "8"]) == 2  # the model fixes the state
+    # a rule-based driver can be given a wider view and other traffic
+    assert main(["evaluate", "--agent", "careful", "--scenario", "overtake", "--episodes", "1", "--n-neighbours", "8",
+                 "--flow-scale", "0.5", "--out", str(tmp_path / "ev3")]) == 0
+    wide = json.loads((tmp_path / "ev3" / "eval.json").read_text())["env"]
+    assert wide["state"]["n_neighbours"] == 8 and wide["backend_kwargs"] == {"flow_scale": 0.5}
     assert main(["train", "--agent", "mst", "--steps", "80", "--out", str(run), "--resume"]) == 0
     assert json.loads((run / "config.json").read_text())["train"]["steps"] == 80
     with pytest.raises(SystemExit):

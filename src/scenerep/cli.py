@@ -41,6 +41,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     env_kwargs = {"frame_skip": args.frame_skip}
     if args.run is not None:
+        if args.n_neighbours is not None:
+            print("error: --n-neighbours is for rule-based agents; a run's state sizes are its model's",
+                  file=sys.stderr)
+            return 2
         from scenerep.training.runs import load_run_policy
 
         make_policy, agent_name, run_cfg = load_run_policy(Path(args.run), args.checkpoint, args.device)
@@ -60,6 +64,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         scenario = args.scenario or "left_turn"
         backend = args.backend or "highway"
         env_kwargs["backend_kwargs"] = backend_kwargs_from_args(args)
+        if args.n_neighbours is not None:
+            env_kwargs["state"] = {"n_neighbours": args.n_neighbours}
 
         def make_policy(env):
             return make_rule_based(agent_name, env)
@@ -188,6 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--flow-scale", type=float, default=None, help="multiply the scenario's traffic flows "
                    "(default: 1, or the run's)")
     add_junctions_argument(e)
+    e.add_argument("--n-neighbours", type=int, default=None,
+                   help="rule-based agents: observe this many nearest neighbours (default 5, Table II)")
     e.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     e.add_argument("--out", help="folder for eval.json, episodes.csv, trajectories/, videos/")
     e.set_defaults(func=cmd_evaluate)
