@@ -260,10 +260,10 @@ class GapAcceptanceDriver(RuleBasedDriver):
     PATH_LENGTH = 90.0
     HORIZON = 7.0
     ZONE_RADIUS = 2.8  # m: lane centre lines closer than this conflict (below a lane width)
-    SPEED_MULTS = (0.7, 1.0, 1.3)
+    SPEED_MULTS = (0.8, 1.0, 1.15)  # (0.7, 1.0, 1.3) left no gap in heavy traffic: 55% on left_turn train
     STOP_BACK = 3.5  # m: the ego's centre stops this far before a conflict zone
     APPROACH_SPEED = 2.0  # m/s: speed allowed at the stop line itself
-    PLAN_ACC = 2.0  # m/s^2: acceleration assumed by the "go" plan
+    PLAN_ACC = 3.0  # m/s^2: acceleration assumed by the "go" plan (the ego's controller reaches 3)
     SPEED_CLEARANCE = 0.25  # s: extra clearance per m/s of the other car (a time gap)
     ON_PATH = 2.6  # m: a prediction this close to our path comes onto it
 
