@@ -214,7 +214,8 @@ def test_dt_trains_offline_from_a_dataset_and_evaluates(tmp_path):
     rng = np.random.default_rng(0)
     episodes = [record_episode(env, lambda obs: rng.uniform(-1, 1, 2), i)[0] for i in range(3)]
     env.close()
-    meta = {"scenario": "overtake", "split": "train", "frame_skip": 3, "state": json.loads(json.dumps(vars(STATE)))}
+    meta = {"scenario": "overtake", "split": "train", "frame_skip": 3, "state": json.loads(json.dumps(vars(STATE))),
+            "backend_kwargs": {"flow_scale": 0.5}}
     path = EpisodeDataset.from_episodes(episodes, meta).save(tmp_path / "data.npz")
     run = tmp_path / "dt"
     args = ["train", "--agent", "dt", "--dataset", str(path), "--steps", "20", "--log-every", "10",
@@ -224,6 +225,7 @@ def test_dt_trains_offline_from_a_dataset_and_evaluates(tmp_path):
     assert [int(r["step"]) for r in rows] == [10, 20] and np.isfinite(float(rows[-1]["loss_action"]))
     config = json.loads((run / "config.json").read_text())
     assert config["dataset"]["episodes"] == 3 and config["agent"]["context"] == 5
+    assert config["env"]["backend_kwargs"] == {"flow_scale": 0.5}  # the data's traffic, for evaluate --run
     # Resume extends the run.
     assert main(["train", "--out", str(run), "--resume", "--steps", "30"]) == 0
     assert int(list(csv.DictReader(open(run / "progress.csv")))[-1]["step"]) == 30

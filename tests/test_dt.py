@@ -294,7 +294,7 @@ def test_collect_with_the_trained_agent(tiny_run, tmp_path):
     assert m["stochastic"] is True and m["agent"] == "mst-no-routes" and m["scenario"] == "overtake"
     assert m["split"] == "train" and m["source_run"] == str(tiny_run.resolve()) and m["frame_skip"] == 3
     assert m["episode_index_offset"] == COLLECT_EPISODE_OFFSET and "created" in m
-    assert "source_git_commit" in m
+    assert "source_git_commit" in m and m["backend_kwargs"] == {}  # the run's traffic settings
     json.dumps(m)
     back = EpisodeDataset.load(out)
     assert back.meta == m and len(back) == len(ds) and back.num_steps == ds.num_steps

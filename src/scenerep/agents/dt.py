@@ -336,6 +336,7 @@ def collect_dataset(
             "split": split,
             "frame_skip": env_cfg["frame_skip"],
             "state": env_cfg["state"],
+            "backend_kwargs": run_env_kwargs(config)["backend_kwargs"],
             "episode_index_offset": COLLECT_EPISODE_OFFSET,
             "episodes_wanted": episodes_wanted,
             "episodes_attempted": attempts,

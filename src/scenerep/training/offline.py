@@ -78,11 +78,14 @@ def train_offline(train: TrainConfig, cfg: DTConfig, out: Path, dataset: str | P
         rng.bit_generator.state = json.loads(ck.state["rng"]["bit_generator"])
         c = OfflineCounters(**{k: v for k, v in ck.meta["counters"].items() if k in OfflineCounters.__dataclass_fields__})
     train.scenario = meta["scenario"]
+    # The traffic the data came from (the collector records it), unless given on the CLI:
+    # `evaluate --run` then tests the DT on the traffic its source agent drove in.
+    train.backend_kwargs = dict(train.backend_kwargs or meta.get("backend_kwargs") or {})
     config: dict[str, Any] = {
         "train": asdict(train),
         "agent": cfg.to_dict(),
         "env": {"scenario": meta["scenario"], "split": meta["split"], "backend": train.backend,
-                "frame_skip": meta["frame_skip"], "state": meta["state"], "backend_kwargs": {}, "raster": None},
+                "frame_skip": meta["frame_skip"], "state": meta["state"], "backend_kwargs": train.backend_kwargs, "raster": None},
         "dataset": {"path": str(Path(dataset).resolve()), "episodes": len(data), "steps": data.num_steps,
                     "meta": meta},
         "device": str(device),
