@@ -3,7 +3,9 @@
 # a checkpoint (so the queue can be restarted after any interruption):
 #   RUNS=/data/runs bash scripts/full_runs.sh "scenerep left_turn" "mst left_turn" "ppo left_turn"
 # Each job is "AGENT SCENARIO [SEED]"; runs go to $RUNS/SCENARIO/AGENT_fs3_sSEED, logs next to them.
-# Frame skip 3 (the authors' code; see the README), everything else the agent's defaults.
+# Frame skip 3 (the authors' code; see the README), everything else the agent's defaults;
+# TRAIN_ARGS adds options to a new run (e.g. TRAIN_ARGS="--junctions straight", the traffic
+# of the README's left-turn runs); a resumed run keeps its own.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${RUNS:-runs/full}
@@ -17,7 +19,7 @@ for job in "$@"; do
     "$SCENEREP" train --out "$out" --resume >> "$out.log" 2>&1
   else
     "$SCENEREP" train --agent "$agent" --scenario "$scenario" --seed "$seed" --frame-skip 3 \
-      --steps 100000 --out "$out" >> "$out.log" 2>&1
+      --steps 100000 ${TRAIN_ARGS:-} --out "$out" >> "$out.log" 2>&1
   fi
   "$SCENEREP" evaluate --run "$out" --split test --episodes 50 --out "$out/eval_test_best" >> "$out.log" 2>&1
 done
