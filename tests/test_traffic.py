@@ -85,3 +85,8 @@ def test_the_straight_line_junction_model_keeps_the_earlier_traffic():
 def test_an_unknown_junction_model_is_named_with_the_valid_ones():
     with pytest.raises(ValueError, match="unknown junction model 'curvy'; valid: route, straight"):
         ScenarioEnv("left_turn", backend_kwargs={"junctions": "curvy"})
+
+
+def test_a_setting_the_backend_does_not_have_is_named_with_its_settings():
+    with pytest.raises(ValueError, match="backend 'highway' has no setting 'lights'; its settings: flow_scale, junctions"):
+        ScenarioEnv("left_turn", backend_kwargs={"lights": True})

@@ -13,6 +13,7 @@ def make_backend(name: str, scenario: ScenarioSpec, split: str, **kwargs) -> Sim
     if name == "highway":
         from scenerep.backends.highway.backend import HighwayBackend
 
+        _check_options(HighwayBackend, name, kwargs)
         return HighwayBackend(scenario, split, **kwargs)
     if name == "smarts":
         try:
@@ -24,5 +25,18 @@ def make_backend(name: str, scenario: ScenarioSpec, split: str, **kwargs) -> Sim
                 "backend 'smarts' is not available here: install the extra with "
                 "`pip install -e .[smarts]` (see the README)"
             ) from exc
+        _check_options(SmartsBackend, name, kwargs)
         return SmartsBackend(scenario, split, **kwargs)
     raise ValueError(f"unknown backend {name!r}; valid backends: {', '.join(BACKENDS)}")
+
+
+def _check_options(cls: type, name: str, kwargs: dict) -> None:
+    """A backend setting the backend does not have is an error naming the ones it has
+    (e.g. `junctions` is the highway traffic's)."""
+    import inspect
+
+    valid = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "scenario", "split")]
+    unknown = sorted(set(kwargs) - set(valid))
+    if unknown:
+        raise ValueError(f"backend {name!r} has no setting {', '.join(map(repr, unknown))}; "
+                         f"its settings: {', '.join(valid)}")
