@@ -300,8 +300,8 @@ def collect_dataset(
     fn = policy_fn if policy_fn is not None else (lambda obs: agent.act(obs, deterministic=False))
     # The run's frame skip, state sizes and raster frames (an image agent as the source
     # sees its frames), and its backend settings.
-    env = ScenarioEnv(scenario=scenario, split=split, backend=env_cfg.get("backend", "highway"),
-                      **run_env_kwargs(config))
+    env_kwargs = run_env_kwargs(config)
+    env = ScenarioEnv(scenario=scenario, split=split, backend=env_cfg.get("backend", "highway"), **env_kwargs)
     kept: list[Episode] = []
     outcomes: dict[str, int] = {}
     attempts = 0
@@ -336,7 +336,7 @@ def collect_dataset(
             "split": split,
             "frame_skip": env_cfg["frame_skip"],
             "state": env_cfg["state"],
-            "backend_kwargs": run_env_kwargs(config)["backend_kwargs"],
+            "backend_kwargs": env_kwargs["backend_kwargs"],
             "episode_index_offset": COLLECT_EPISODE_OFFSET,
             "episodes_wanted": episodes_wanted,
             "episodes_attempted": attempts,

@@ -69,7 +69,9 @@ def _agent_config_classes() -> dict[str, type]:
 
 def add_junctions_argument(parser: argparse.ArgumentParser) -> None:
     """`--junctions`: the highway backend's junction model (see `JunctionRoad`)."""
-    parser.add_argument("--junctions", choices=("route", "straight"), default=None,
+    from scenerep.backends.highway import JUNCTION_MODELS
+
+    parser.add_argument("--junctions", choices=JUNCTION_MODELS, default=None,
                         help="highway traffic's junction rule: route (default) or straight (the traffic "
                              "before commit c49fb41, to reproduce the runs made on it)")
 

@@ -14,7 +14,7 @@ import numpy as np
 from highway_env.vehicle.controller import ControlledVehicle
 
 from scenerep.backends.base import Mission, SimError, VehicleStates
-from scenerep.backends.highway import roads
+from scenerep.backends.highway import junction_model, roads
 from scenerep.backends.highway.traffic import DriverParams, JunctionRoad, TrafficVehicle, _update_lane
 from scenerep.scenarios.catalog import SIM_DT, ScenarioSpec
 from scenerep.scene.lane_graph import Lane, LaneGraph, wrap_to_pi
@@ -134,9 +134,7 @@ class HighwayBackend:
     dt = SIM_DT
 
     def __init__(self, scenario: ScenarioSpec, split: str, flow_scale: float = 1.0, junctions: str = "route"):
-        if junctions not in JunctionRoad.JUNCTION_MODELS:
-            raise ValueError(f"unknown junction model {junctions!r}; valid: {', '.join(JunctionRoad.JUNCTION_MODELS)}")
-        self.junctions = junctions
+        self.junctions = junction_model(junctions)  # checked here, before the first reset
         self.scenario = scenario
         self.split = split
         self.drivers = scenario.splits[split].drivers

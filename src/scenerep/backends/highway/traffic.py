@@ -45,6 +45,7 @@ from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 
+from scenerep.backends.highway import junction_model
 from scenerep.scenarios.catalog import DriverDistribution
 
 
@@ -283,18 +284,13 @@ class JunctionRoad(Road):
     """
 
     REGULATION_PERIOD = 5  # simulation steps (0.5 s at 10 Hz)
-    JUNCTION_MODELS = ("route", "straight")
-    """How futures are predicted: along each car's route (the default), or as straight lines
-    with no fork rule (the traffic before commit c49fb41, kept to reproduce its results)."""
     TIMES = np.arange(0.25, 3.01, 0.25)
     CONFLICT_RADIUS = 3.0  # m: below a lane width, so cars on parallel or opposite lanes never "conflict"
 
     def __init__(self, network, np_random, rng: np.random.Generator,
                  junction_roads: frozenset[tuple[str, str]] = frozenset(), junctions: str = "route"):
         super().__init__(network=network, vehicles=[], np_random=np_random, record_history=False)
-        if junctions not in self.JUNCTION_MODELS:
-            raise ValueError(f"unknown junction model {junctions!r}; valid: {', '.join(self.JUNCTION_MODELS)}")
-        self.junctions = junctions
+        self.junctions = junction_model(junctions)  # see JUNCTION_MODELS
         self.rng = rng
         self.junction_roads = junction_roads
         self.ego = None
@@ -393,8 +389,8 @@ def _route_prediction(v, times_T: np.ndarray, pos_2: np.ndarray, vel_2: np.ndarr
         if _from != last_index[1] or _to not in net.graph.get(_from, {}):
             continue  # a road already passed, or one not joined to the last
         lanes = net.graph[_from][_to]
-        ids = [i for i in range(len(lanes)) if _connects(net, last_index, (_from, _to))
-               and np.linalg.norm(lanes[i].position(0, 0) - last.position(last.length, 0)) < 1.0]
+        end = last.position(last.length, 0)
+        ids = [i for i, nxt in enumerate(lanes) if np.linalg.norm(nxt.position(0, 0) - end) < 1.0]
         i = ids[0] if ids else (_id if _id is not None and _id < len(lanes) else min(last_index[2], len(lanes) - 1))
         chain.append(((_from, _to, i), lanes[i]))
         if len(chain) >= 4:
