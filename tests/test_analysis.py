@@ -36,3 +36,26 @@ def test_plot_names_a_missing_column_and_a_missing_run(tmp_path):
         plot_progress([run], tmp_path / "x.png", ("q_mean",))
     with pytest.raises(ValueError, match="no progress.csv"):
         read_progress(tmp_path / "nothing")
+
+
+def _config(run, **agent):
+    import json
+
+    cfg = {"train": {"agent": "mst", "scenario": "left_turn", "seed": 0, "steps": 100, "out": str(run)},
+           "agent": {"lr": 1e-4, "init_alpha": 1.0, **agent}}
+    (run / "config.json").write_text(json.dumps(cfg))
+
+
+def test_labels_name_the_settings_that_differ(tmp_path):
+    from scenerep.analysis.curves import run_labels
+
+    a, b = _run(tmp_path, "a"), _run(tmp_path, "b")
+    _config(a)
+    _config(b, init_alpha=0.1)
+    assert run_labels([a, b]) == ["mst left_turn s0 init_alpha=1.0", "mst left_turn s0 init_alpha=0.1"]
+    _config(b)
+    assert run_labels([a, b]) == ["mst left_turn s0", "mst left_turn s0"]  # the folder `out` is not a setting
+    out = plot_progress([a, b], tmp_path / "e.png", ("success_rate", "loss_critic"), labels=["x", "y"])
+    assert out.exists()
+    with pytest.raises(ValueError, match="2 runs"):
+        plot_progress([a, b], tmp_path / "f.png", labels=["x"])

@@ -154,7 +154,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def cmd_plot(args: argparse.Namespace) -> int:
     from scenerep.analysis.curves import RATES, plot_progress
 
-    out = plot_progress([Path(r) for r in args.runs], Path(args.out), tuple(args.metric or RATES), args.smooth)
+    out = plot_progress([Path(r) for r in args.runs], Path(args.out), tuple(args.metric or RATES), args.smooth,
+                        args.label)
     print(f"wrote {out}")
     return 0
 
@@ -249,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--metric", action="append", default=None,
                     help="progress.csv column (repeatable; default: success, collision, stagnation rates)")
     pl.add_argument("--smooth", type=int, default=5, help="moving average over this many log rows")
+    pl.add_argument("--label", action="append", default=None,
+                    help="legend label of a run (repeat once per run, in order; default: agent, scenario, "
+                         "seed and the settings that differ between the runs)")
     pl.add_argument("--out", required=True, help="PNG file")
     pl.set_defaults(func=cmd_plot)
 

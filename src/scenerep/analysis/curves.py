@@ -21,23 +21,59 @@ def read_progress(run: Path) -> dict[str, list[float]]:
     return {k: [float(r[k]) if r[k] not in ("", None) else float("nan") for r in rows] for k in rows[0]}
 
 
-def plot_progress(runs: list[Path], out: Path, metrics: tuple[str, ...] = RATES, smooth: int = 5) -> Path:
-    """One panel per metric, one line per run (labelled agent/scenario/seed), moving
-    average over `smooth` log rows; writes a PNG."""
+_LABEL_SECTIONS = ("train", "agent")
+_LABEL_SKIP = {"out", "device", "threads", "resume", "log_every", "checkpoint_every"}
+
+
+def _settings(run: Path) -> dict[str, object]:
+    """The run's scalar train and agent settings (flattened), from its config.json."""
+    cfg_path = Path(run) / "config.json"
+    if not cfg_path.exists():
+        return {}
+    cfg = json.loads(cfg_path.read_text())
+    flat: dict[str, object] = {}
+    for section in _LABEL_SECTIONS:
+        for key, value in (cfg.get(section) or {}).items():
+            if key not in _LABEL_SKIP and isinstance(value, (int, float, str, bool)):
+                flat[key] = value
+    return flat
+
+
+def run_labels(runs: list[Path]) -> list[str]:
+    """One legend label per run: agent, scenario and seed, plus every setting whose value
+    differs between the plotted runs (so two mst runs differing in `init_alpha` are told
+    apart). A run without config.json is labelled by its folder name."""
+    settings = [_settings(r) for r in runs]
+    keys = sorted({k for s in settings for k in s})
+    differing = [k for k in keys if k not in ("agent", "scenario", "seed")
+                 and len({repr(s.get(k)) for s in settings}) > 1]
+    labels = []
+    for run, s in zip(runs, settings):
+        if not s:
+            labels.append(Path(run).name)
+            continue
+        extra = " ".join(f"{k}={s[k]}" for k in differing if k in s)
+        labels.append(" ".join(x for x in (f"{s['agent']} {s['scenario']} s{s['seed']}", extra) if x))
+    return labels
+
+
+def plot_progress(runs: list[Path], out: Path, metrics: tuple[str, ...] = RATES, smooth: int = 5,
+                  labels: list[str] | None = None) -> Path:
+    """One panel per metric, one line per run, moving average over `smooth` log rows;
+    writes a PNG. Rates share a [0, 1] axis, alpha gets a log axis. `labels` (one per
+    run) replaces the automatic labels of `run_labels`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
+    if labels is not None and len(labels) != len(runs):
+        raise ValueError(f"{len(labels)} labels for {len(runs)} runs: give one --label per run")
+    labels = labels if labels is not None else run_labels(runs)
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.2), squeeze=False)
-    for run in runs:
+    for run, label in zip(runs, labels):
         data = read_progress(run)
-        cfg_path = Path(run) / "config.json"
-        label = Path(run).name
-        if cfg_path.exists():
-            t = json.loads(cfg_path.read_text())["train"]
-            label = f"{t['agent']} {t['scenario']} s{t['seed']}"
         steps = np.asarray(data["step"])
         for ax, metric in zip(axes[0], metrics):
             if metric not in data:
@@ -46,11 +82,16 @@ def plot_progress(runs: list[Path], out: Path, metrics: tuple[str, ...] = RATES,
             k = max(1, min(smooth, len(y)))
             y_s = np.convolve(y, np.ones(k) / k, mode="valid")
             ax.plot(steps[k - 1:], y_s, label=label)
-            ax.set_title(metric.replace("_", " ") + " (last 20 episodes)")
             ax.set_xlabel("agent steps")
-            ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+            if metric.endswith("_rate"):
+                ax.set_title(metric.replace("_", " ") + " (last 20 episodes)")
+                ax.set_ylim(-0.02, 1.02)
+            else:
+                ax.set_title(metric.replace("_", " "))
+                if metric == "alpha":
+                    ax.set_yscale("log")
+    axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
