@@ -59,3 +59,20 @@ def test_labels_name_the_settings_that_differ(tmp_path):
     assert out.exists()
     with pytest.raises(ValueError, match="2 runs"):
         plot_progress([a, b], tmp_path / "f.png", labels=["x"])
+
+
+def test_window_table_compares_runs_at_equal_steps(tmp_path):
+    from scenerep.analysis.curves import run_labels, window_table
+
+    a, b = _run(tmp_path, "a"), _run(tmp_path, "b")
+    _config(a)
+    _config(b, init_alpha=0.1, lstm_hidden=256)  # lstm_hidden: a setting a's older config lacks
+    assert run_labels([a, b])[1] == "mst left_turn s0 init_alpha=0.1"
+    table = window_table([a, b], window=1000).splitlines()
+    assert len(table) == 2 + 2  # header, rule, 0-1k, 1-2k
+    # steps 200..1000 have success 0.1..0.5 -> mean 30%; collision 70%
+    assert table[2].startswith("| 0-1k | 30 / 70 / 0, alpha nan")
+    assert table[3].startswith("| 1-2k | 80 / 20 / 0")
+    with pytest.raises(ValueError, match="positive"):
+        window_table([a], window=0)
+    assert main(["progress", str(a), str(b), "--window", "1000"]) == 0

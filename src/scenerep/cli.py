@@ -151,6 +151,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_progress(args: argparse.Namespace) -> int:
+    from scenerep.analysis.curves import window_table
+
+    print(window_table([Path(r) for r in args.runs], args.window, args.label))
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from scenerep.analysis.curves import RATES, plot_progress
 
@@ -255,6 +262,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "seed and the settings that differ between the runs)")
     pl.add_argument("--out", required=True, help="PNG file")
     pl.set_defaults(func=cmd_plot)
+
+    pg = sub.add_parser("progress", help="training progress of run folders per window of steps, as a markdown "
+                                         "table (success / collision / stagnation %%, alpha, entropy)")
+    pg.add_argument("runs", nargs="+", help="run folders (with progress.csv)")
+    pg.add_argument("--window", type=int, default=10_000, help="agent steps per row")
+    pg.add_argument("--label", action="append", default=None, help="column label of a run (once per run, in order)")
+    pg.set_defaults(func=cmd_progress)
 
     d = sub.add_parser("demo", help="short training + test evaluation + a rendered episode")
     d.add_argument("--out", default="runs/demo")

@@ -42,11 +42,14 @@ def _settings(run: Path) -> dict[str, object]:
 def run_labels(runs: list[Path]) -> list[str]:
     """One legend label per run: agent, scenario and seed, plus every setting whose value
     differs between the plotted runs (so two mst runs differing in `init_alpha` are told
-    apart). A run without config.json is labelled by its folder name."""
+    apart; a setting missing from an older run's config is not counted). A run without
+    config.json is labelled by its folder name."""
     settings = [_settings(r) for r in runs]
     keys = sorted({k for s in settings for k in s})
+    with_config = [s for s in settings if s]
     differing = [k for k in keys if k not in ("agent", "scenario", "seed")
-                 and len({repr(s.get(k)) for s in settings}) > 1]
+                 and all(k in s for s in with_config)  # a setting an older config lacks is not a difference
+                 and len({repr(s[k]) for s in with_config}) > 1]
     labels = []
     for run, s in zip(runs, settings):
         if not s:
@@ -98,3 +101,34 @@ def plot_progress(runs: list[Path], out: Path, metrics: tuple[str, ...] = RATES,
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def window_table(runs: list[Path], window: int = 10_000, labels: list[str] | None = None) -> str:
+    """A markdown table of training progress per window of `window` agent steps: for each
+    run, mean success / collision / stagnation rate (%, over the window's log rows) and the
+    temperature alpha and policy entropy at the window's last row. This is how runs that
+    differ in one setting are compared at equal steps."""
+    import math
+
+    if window <= 0:
+        raise ValueError(f"window must be a positive number of steps, got {window}")
+    labels = labels if labels is not None else run_labels(runs)
+    if len(labels) != len(runs):
+        raise ValueError(f"{len(labels)} labels for {len(runs)} runs: give one --label per run")
+    data = [read_progress(r) for r in runs]
+    last_step = max(d["step"][-1] for d in data)
+    lines = ["| steps | " + " | ".join(labels) + " |", "|---" * (len(runs) + 1) + "|"]
+    lo = 0
+    while lo < last_step:
+        cells = []
+        for d in data:
+            rows = [i for i, s in enumerate(d["step"]) if lo < s <= lo + window]
+            if not rows:
+                cells.append("-")
+                continue
+            rates = [100 * sum(d[k][i] for i in rows) / len(rows) for k in RATES]
+            alpha, entropy = (d[k][rows[-1]] if k in d else math.nan for k in ("alpha", "entropy"))
+            cells.append("{:.0f} / {:.0f} / {:.0f}, alpha {:.2g}, H {:.2f}".format(*rates, alpha, entropy))
+        lines.append(f"| {lo // 1000}-{(lo + window) // 1000}k | " + " | ".join(cells) + " |")
+        lo += window
+    return "\n".join(lines)
