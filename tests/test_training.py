@@ -122,3 +122,20 @@ def test_cli_train_evaluate_and_errors(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["evaluate", "--agent", "nosuch"])
     assert "valid agents: rdm" in capsys.readouterr().err
+
+
+def test_best_checkpoint_ignores_random_warm_up_episodes(tmp_path):
+    """Warm-up actions are random: a window of lucky warm-up episodes must not crown the
+    untrained network as `best` (it did on SMARTS' left turn: 75% by luck, 0% at test)."""
+    cfg = TrainConfig(agent="mst", scenario="overtake", steps=200, seed=0, log_every=40, checkpoint_every=1,
+                      threads=1, overlap=False)
+    trainer = Trainer(cfg, AgentConfig(**{**TINY, "warmup_steps": 10_000}), tmp_path / "w", progress=False)
+    c = trainer.train()
+    assert c.episodes > 0 and c.policy_episodes == 0  # every episode began in the warm-up
+    best = tmp_path / "w" / "checkpoints" / "best"
+    c.outcomes = ["success"] * 20  # a perfect window of warm-up episodes
+    trainer._maybe_save_best()
+    assert not best.exists()
+    c.policy_episodes = 20  # the same window, driven by the policy
+    trainer._maybe_save_best()
+    assert (best / "agent.pt").exists() and c.best_success == 1.0

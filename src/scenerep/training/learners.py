@@ -28,6 +28,9 @@ class Learner(Protocol):
     agent: Any
     loss_keys: tuple[str, ...]
     """Columns of progress.csv after the outcome rates, in this order."""
+    policy_start_step: int
+    """First agent step whose action comes from the learned policy (before it: random
+    warm-up actions). Only episodes begun from here on can select the `best` checkpoint."""
 
     def act(self, obs: dict[str, np.ndarray], step: int) -> np.ndarray:
         """The training action at agent step `step`."""
@@ -67,6 +70,7 @@ class OffPolicyLearner:
         self.buffer = ReplayBuffer(obs_space, cfg.buffer_size, future_horizon=cfg.slt_horizon if agent.use_slt else 0,
                                    device=device, seed=seed + 2)
         self.rng = np.random.default_rng(seed + 3)  # warm-up actions
+        self.policy_start_step = cfg.warmup_steps
 
     def act(self, obs, step: int) -> np.ndarray:
         if step < self.cfg.warmup_steps:
@@ -106,6 +110,7 @@ class OnPolicyLearner:
     across episode ends (GAE never bootstraps across them)."""
 
     loss_keys = PPO_LOSS_KEYS
+    policy_start_step = 0
 
     def __init__(self, agent, obs_space: gym.spaces.Dict) -> None:
         self.agent = agent

@@ -101,6 +101,9 @@ class Counters:
     wall_s: float = 0.0
     outcomes: list[str] = field(default_factory=list)
     returns: list[float] = field(default_factory=list)
+    policy_episodes: int = 0
+    """Finished episodes begun at or after the learner's `policy_start_step` (a run saved
+    before this field existed resumes at 0: its `best` then waits for 20 more episodes)."""
 
 
 class Trainer:
@@ -170,7 +173,7 @@ class Trainer:
         try:
             while c.step < cfg.steps:
                 obs, info = self.env.reset(seed=cfg.seed * EPISODES_PER_SEED + c.episodes)
-                ep_return, outcome = 0.0, None
+                ep_return, outcome, ep_start = 0.0, None, c.step
                 while c.step < cfg.steps:
                     action = self.learner.act(obs, c.step)
                     update_now = self.learner.update_due(c.step)
@@ -213,6 +216,8 @@ class Trainer:
                 c.outcomes.append(outcome)
                 c.returns.append(ep_return)
                 c.episodes += 1
+                if ep_start >= self.learner.policy_start_step:
+                    c.policy_episodes += 1
                 writer.add_scalar("episode/return", ep_return, c.step)
                 self._maybe_save_best()
                 if c.episodes % cfg.checkpoint_every == 0 or c.episodes == stop_after_episodes:
@@ -272,9 +277,12 @@ class Trainer:
     # ------------------------------------------------------------ checkpoints
     def _maybe_save_best(self) -> None:
         """`best` = highest success rate over the last 20 training episodes (the paper
-        selects its test policy so); ties go to the later policy, which trained longer."""
+        selects its test policy so); ties go to the later policy, which trained longer.
+        Only windows of episodes that the policy drove count: warm-up episodes act at
+        random, and a random driver's luck (up to 75% on SMARTS' left turn) would
+        otherwise crown an untrained network."""
         c = self.counters
-        if len(c.outcomes) < WINDOW:
+        if len(c.outcomes) < WINDOW or c.policy_episodes < WINDOW:
             return
         rate = self._rates()["success_rate"]
         if rate >= c.best_success and rate > 0:
