@@ -57,6 +57,12 @@ def test_labels_name_the_settings_that_differ(tmp_path):
     assert run_labels([a, b]) == ["mst left_turn s0", "mst left_turn s0"]  # the folder `out` is not a setting
     out = plot_progress([a, b], tmp_path / "e.png", ("success_rate", "loss_critic"), labels=["x", "y"])
     assert out.exists()
+    rows = list(csv.reader((b / "progress.csv").read_text().splitlines()))  # give b alone an alpha column
+    with open(b / "progress.csv", "w", newline="") as f:
+        csv.writer(f).writerows([rows[0] + ["alpha"]] + [r + ["0.5"] for r in rows[1:]])
+    assert plot_progress([a, b], tmp_path / "g.png", ("success_rate", "alpha")).exists()
+    with pytest.raises(ValueError, match="no column 'q_mean'"):
+        plot_progress([a, b], tmp_path / "h.png", ("q_mean",))
     with pytest.raises(ValueError, match="2 runs"):
         plot_progress([a, b], tmp_path / "f.png", labels=["x"])
 

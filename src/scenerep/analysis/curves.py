@@ -63,8 +63,9 @@ def run_labels(runs: list[Path]) -> list[str]:
 def plot_progress(runs: list[Path], out: Path, metrics: tuple[str, ...] = RATES, smooth: int = 5,
                   labels: list[str] | None = None) -> Path:
     """One panel per metric, one line per run, moving average over `smooth` log rows;
-    writes a PNG. Rates share a [0, 1] axis, alpha gets a log axis. `labels` (one per
-    run) replaces the automatic labels of `run_labels`."""
+    writes a PNG. Rates share a [0, 1] axis, alpha gets a log axis; a run without a
+    metric's column is left out of that panel. `labels` (one per run) replaces the
+    automatic labels of `run_labels`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -75,12 +76,16 @@ def plot_progress(runs: list[Path], out: Path, metrics: tuple[str, ...] = RATES,
         raise ValueError(f"{len(labels)} labels for {len(runs)} runs: give one --label per run")
     labels = labels if labels is not None else run_labels(runs)
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.2), squeeze=False)
-    for run, label in zip(runs, labels):
-        data = read_progress(run)
+    data_by_run = [read_progress(run) for run in runs]
+    for metric in metrics:  # a panel needs one run with the column (PPO has no alpha)
+        if not any(metric in data for data in data_by_run):
+            raise ValueError(f"{runs[0]}: progress.csv has no column {metric!r}; "
+                             f"columns: {', '.join(data_by_run[0])}")
+    for data, label in zip(data_by_run, labels):
         steps = np.asarray(data["step"])
         for ax, metric in zip(axes[0], metrics):
             if metric not in data:
-                raise ValueError(f"{run}: progress.csv has no column {metric!r}; columns: {', '.join(data)}")
+                continue
             y = np.asarray(data[metric])
             k = max(1, min(smooth, len(y)))
             y_s = np.convolve(y, np.ones(k) / k, mode="valid")
