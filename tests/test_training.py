@@ -126,7 +126,7 @@ def test_cli_train_evaluate_and_errors(tmp_path, capsys):
 
 def test_best_checkpoint_ignores_random_warm_up_episodes(tmp_path):
     """Warm-up actions are random: a window of lucky warm-up episodes must not crown the
-    untrained network as `best` (it did on SMARTS' left turn: 75% by luck, 0% at test)."""
+    untrained network as `best` (it did on SMARTS' left turn: 80% by luck, 0% at test)."""
     cfg = TrainConfig(agent="mst", scenario="overtake", steps=200, seed=0, log_every=40, checkpoint_every=1,
                       threads=1, overlap=False)
     trainer = Trainer(cfg, AgentConfig(**{**TINY, "warmup_steps": 10_000}), tmp_path / "w", progress=False)

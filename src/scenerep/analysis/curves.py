@@ -60,6 +60,15 @@ def run_labels(runs: list[Path]) -> list[str]:
     return labels
 
 
+def _labels_for(runs: list[Path], labels: list[str] | None) -> list[str]:
+    """`labels` checked against `runs` (one each), or the automatic `run_labels`."""
+    if labels is None:
+        return run_labels(runs)
+    if len(labels) != len(runs):
+        raise ValueError(f"{len(labels)} labels for {len(runs)} runs: give one --label per run")
+    return labels
+
+
 def plot_progress(runs: list[Path], out: Path, metrics: tuple[str, ...] = RATES, smooth: int = 5,
                   labels: list[str] | None = None) -> Path:
     """One panel per metric, one line per run, moving average over `smooth` log rows;
@@ -72,9 +81,7 @@ def plot_progress(runs: list[Path], out: Path, metrics: tuple[str, ...] = RATES,
     import matplotlib.pyplot as plt
     import numpy as np
 
-    if labels is not None and len(labels) != len(runs):
-        raise ValueError(f"{len(labels)} labels for {len(runs)} runs: give one --label per run")
-    labels = labels if labels is not None else run_labels(runs)
+    labels = _labels_for(runs, labels)
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.2), squeeze=False)
     data_by_run = [read_progress(run) for run in runs]
     for metric in metrics:  # a panel needs one run with the column (PPO has no alpha)
@@ -117,9 +124,7 @@ def window_table(runs: list[Path], window: int = 10_000, labels: list[str] | Non
 
     if window <= 0:
         raise ValueError(f"window must be a positive number of steps, got {window}")
-    labels = labels if labels is not None else run_labels(runs)
-    if len(labels) != len(runs):
-        raise ValueError(f"{len(labels)} labels for {len(runs)} runs: give one --label per run")
+    labels = _labels_for(runs, labels)
     data = [read_progress(r) for r in runs]
     last_step = max(d["step"][-1] for d in data)
     lines = ["| steps | " + " | ".join(labels) + " |", "|---" * (len(runs) + 1) + "|"]

@@ -70,10 +70,13 @@ class OffPolicyLearner:
         self.buffer = ReplayBuffer(obs_space, cfg.buffer_size, future_horizon=cfg.slt_horizon if agent.use_slt else 0,
                                    device=device, seed=seed + 2)
         self.rng = np.random.default_rng(seed + 3)  # warm-up actions
-        self.policy_start_step = cfg.warmup_steps
+
+    @property
+    def policy_start_step(self) -> int:
+        return self.cfg.warmup_steps
 
     def act(self, obs, step: int) -> np.ndarray:
-        if step < self.cfg.warmup_steps:
+        if step < self.policy_start_step:
             return self.rng.uniform(-1.0, 1.0, 2).astype(np.float32)
         return self.agent.act(obs, deterministic=False)
 

@@ -279,10 +279,11 @@ class Trainer:
         """`best` = highest success rate over the last 20 training episodes (the paper
         selects its test policy so); ties go to the later policy, which trained longer.
         Only windows of episodes that the policy drove count: warm-up episodes act at
-        random, and a random driver's luck (up to 75% on SMARTS' left turn) would
-        otherwise crown an untrained network."""
+        random, and a random driver's luck (80% over a window on SMARTS' left turn) would
+        otherwise crown an untrained network. (policy_episodes <= len(outcomes), so this
+        also waits for the first full window.)"""
         c = self.counters
-        if len(c.outcomes) < WINDOW or c.policy_episodes < WINDOW:
+        if c.policy_episodes < WINDOW:
             return
         rate = self._rates()["success_rate"]
         if rate >= c.best_success and rate > 0:
