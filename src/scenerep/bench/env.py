@@ -10,14 +10,20 @@ from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.scenarios.catalog import PAPER_SCENARIOS
 
 
-def bench_env(scenarios: list[str] | None, backend: str = "highway", steps: int = 300) -> dict:
+def bench_env(scenarios: list[str] | None, backend: str = "highway", steps: int = 300,
+              flow_scale: float = 1.0) -> dict:
     """Per scenario, in one run: full env steps/s (simulation + scene state + outcome), the
     bare simulation step on the same traffic, their ratio, the scene state's share of the
-    step, and the mean number of vehicles on the road."""
+    step, and the mean number of vehicles on the road. `flow_scale` multiplies the traffic
+    flows, to measure a scenario at a given number of vehicles (the speed target names
+    left_turn with at least 16)."""
+    if flow_scale <= 0:
+        raise ValueError(f"flow_scale must be > 0, got {flow_scale}")
     rows = {}
     print(f"{'scenario':<14}{'vehicles':>9}{'env steps/s':>13}{'sim steps/s':>13}{'ratio':>7}{'state %':>9}")
     for name in scenarios or PAPER_SCENARIOS:
-        env = ScenarioEnv(scenario=name, backend=backend)
+        env = ScenarioEnv(scenario=name, backend=backend,
+                          backend_kwargs={"flow_scale": flow_scale} if flow_scale != 1.0 else None)
         rng = np.random.default_rng(0)
         full = sim = state = 0.0
         counted = 0
@@ -47,6 +53,7 @@ def bench_env(scenarios: list[str] | None, backend: str = "highway", steps: int 
                 env.reset(seed=episode)
         env.close()
         r = {
+            "flow_scale": flow_scale,
             "vehicles_mean": float(np.mean(vehicles)),
             "env_steps_per_s": counted / full,
             "sim_steps_per_s": counted / sim,

@@ -65,11 +65,13 @@ class ScenarioSpec:
     flow_rate: float
     """Vehicles per hour on each traffic flow (see the backend for the flows).
 
-    Calibrated (`flow_scale` 1.0) so that the rule-based RDM fails the way the paper's does
+    Scaled (`flow_scale` 1.0) towards the paper's pattern, where the rule-based RDM fails
     while a careful scripted driver still succeeds: the paper's per-lane rates (100 veh/h; 80
     on the roundabout) leave our junctions nearly empty (its SUMO traffic also blocks and
     queues in ways IDM traffic does not), so every rate here is 5x the paper's; the double
     merge, which has no rate in the paper, gets the heaviest (1000 veh/h per route, 4 routes).
+    Not yet calibrated: the RDM still succeeds more often than the paper's (README,
+    "Rule-based drivers (calibration)").
     """
     splits: dict[str, SplitSpec] = field(default_factory=lambda: {"train": TRAIN, "test": TEST})
 
