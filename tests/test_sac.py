@@ -177,6 +177,25 @@ def test_non_finite_loss_is_named(batches):
     assert not moved(before, ag.encoder)  # nothing was stepped
 
 
+def test_slt_lr_scale_scales_only_the_slt_step(batches):
+    """Adam's first step moves each parameter by about its learning rate: with the SLT's
+    rate scaled by 0.1, the SLT-only parameters move a tenth as far, the critic's the same."""
+    def first_step(scale):
+        ag = agent(slt_lr_scale=scale)
+        slt0, critic0 = snapshot(ag.slt.transition_model), snapshot(ag.critic)
+        ag.update(batches[0])
+        slt_move = max((p.detach() - slt0[n]).abs().max().item() for n, p in ag.slt.transition_model.named_parameters())
+        critic_move = [p.detach() - critic0[n] for n, p in ag.critic.named_parameters()]
+        return slt_move, critic_move
+
+    slt_full, critic_full = first_step(1.0)
+    slt_tenth, critic_tenth = first_step(0.1)
+    assert slt_tenth == pytest.approx(0.1 * slt_full, rel=0.05)
+    assert all(torch.equal(a, b) for a, b in zip(critic_full, critic_tenth))
+    with pytest.raises(ValueError, match="slt_lr_scale"):
+        AgentConfig(slt_lr_scale=0.0)
+
+
 def test_bf16_autocast_update(batches):
     ag = agent(bf16_autocast=True)
     out = ag.update(batches[0])

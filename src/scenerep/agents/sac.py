@@ -168,8 +168,8 @@ class SceneRepAgent:
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed + 1)
 
-        def adam(params: list[Tensor]) -> torch.optim.Adam:
-            return torch.optim.Adam(params, lr=cfg.lr, fused=self.device.type in ("cpu", "cuda"))
+        def adam(params: list[Tensor], lr: float = cfg.lr) -> torch.optim.Adam:
+            return torch.optim.Adam(params, lr=lr, fused=self.device.type in ("cpu", "cuda"))
 
         self.critic_params = [*self.encoder.parameters(), *self.critic.parameters()]
         self.actor_params = list(self.actor.parameters())
@@ -177,7 +177,7 @@ class SceneRepAgent:
         self.critic_optimizer = adam(self.critic_params)
         self.actor_optimizer = adam(self.actor_params)
         self.alpha_optimizer = adam([self.log_alpha])
-        self.slt_optimizer = adam(self.slt_params) if self.slt else None
+        self.slt_optimizer = adam(self.slt_params, cfg.lr * cfg.slt_lr_scale) if self.slt else None
 
     # ------------------------------------------------------------------ helpers
     def modules(self) -> dict[str, nn.Module]:

@@ -58,7 +58,7 @@ class AgentConfig(DictConfig):
     """Upper clip of the actor's log standard deviation."""
     # --- SAC optimisation (Algorithm 1, Table II) ---
     lr: float = 1e-4
-    """Adam learning rate of every optimiser (critic, actor, alpha, SLT)."""
+    """Adam learning rate of every optimiser (critic, actor, alpha; the SLT's times `slt_lr_scale`)."""
     gamma: float = 0.99
     """Discount rate gamma."""
     tau: float = 0.005
@@ -74,6 +74,10 @@ class AgentConfig(DictConfig):
     """T_G = T_f: future steps predicted by the sequential latent transformer."""
     slt_projector_hidden: int = 128
     """Hidden width of the projector MLP Theta (authors: 2 x width)."""
+    slt_lr_scale: float = 1.0
+    """The SLT optimiser's learning rate as a multiple of `lr` (1: the paper's one rate for
+    all). Its Adam steps move the shared encoder as far as the critic's do, whatever the
+    loss's size; a smaller scale weakens the auxiliary task's pull on the encoder."""
     augment: bool = True
     """Apply upsilon to the critic's states too (Algorithm 1 augments s_t..s_{t+T_f} first)."""
     augment_max_angle: float = math.pi / 2
@@ -103,6 +107,8 @@ class AgentConfig(DictConfig):
             raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
         if self.slt_horizon < 0:
             raise ValueError(f"slt_horizon must be >= 0, got {self.slt_horizon}")
+        if not self.slt_lr_scale > 0:
+            raise ValueError(f"slt_lr_scale must be > 0, got {self.slt_lr_scale}")
         if self.image_pad < 0:
             raise ValueError(f"image_pad must be >= 0, got {self.image_pad}")
         for name in ("batch_size", "buffer_size", "width", "heads", "lstm_hidden", "drq_views"):
