@@ -139,3 +139,15 @@ def test_best_checkpoint_ignores_random_warm_up_episodes(tmp_path):
     c.policy_episodes = 20  # the same window, driven by the policy
     trainer._maybe_save_best()
     assert (best / "agent.pt").exists() and c.best_success == 1.0
+
+
+def test_simulator_worker_ends_quietly_when_the_trainer_is_gone():
+    """A killed trainer closes its end of the pipe: the worker must return, not raise
+    (it used to print an EOFError / ConnectionResetError traceback on every kill)."""
+    import multiprocessing as mp
+
+    from scenerep.training.env_process import _worker
+
+    trainer_end, worker_end = mp.Pipe()
+    trainer_end.close()
+    assert _worker(worker_end, {"scenario": "left_turn"}) is None

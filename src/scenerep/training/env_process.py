@@ -19,7 +19,11 @@ from scenerep.envs.scenario_env import ScenarioEnv
 def _worker(conn, env_kwargs: dict[str, Any]) -> None:
     env = ScenarioEnv(**env_kwargs)
     while True:
-        cmd, args = conn.recv()
+        try:
+            cmd, args = conn.recv()
+        except (EOFError, ConnectionError):  # the trainer is gone (killed): end quietly
+            env.close()
+            return
         try:
             if cmd == "reset":
                 result: Any = env.reset(seed=args[0])
