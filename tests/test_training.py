@@ -151,3 +151,7 @@ def test_simulator_worker_ends_quietly_when_the_trainer_is_gone():
     trainer_end, worker_end = mp.Pipe()
     trainer_end.close()
     assert _worker(worker_end, {"scenario": "left_turn"}) is None
+    trainer_end, worker_end = mp.Pipe()  # gone after asking: the reply cannot be sent
+    trainer_end.send(("describe", ()))
+    trainer_end.close()
+    assert _worker(worker_end, {"scenario": "left_turn"}) is None

@@ -18,29 +18,28 @@ from scenerep.envs.scenario_env import ScenarioEnv
 
 def _worker(conn, env_kwargs: dict[str, Any]) -> None:
     env = ScenarioEnv(**env_kwargs)
-    while True:
-        try:
+    try:
+        while True:
             cmd, args = conn.recv()
-        except (EOFError, ConnectionError):  # the trainer is gone (killed): end quietly
-            env.close()
-            return
-        try:
-            if cmd == "reset":
-                result: Any = env.reset(seed=args[0])
-            elif cmd == "step":
-                result = env.step(args[0])
-            elif cmd == "describe":
-                result = (env.observation_space, env.action_space, env.config())
-            elif cmd == "close":
-                env.close()
-                conn.send((True, None))
-                return
+            try:
+                if cmd == "reset":
+                    result: Any = env.reset(seed=args[0])
+                elif cmd == "step":
+                    result = env.step(args[0])
+                elif cmd == "describe":
+                    result = (env.observation_space, env.action_space, env.config())
+                elif cmd == "close":
+                    env.close()
+                    conn.send((True, None))
+                    return
+                else:
+                    raise ValueError(f"unknown command {cmd!r}")
+            except Exception as exc:  # report it to the trainer, which raises it there
+                conn.send((False, f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
             else:
-                raise ValueError(f"unknown command {cmd!r}")
-        except Exception as exc:  # report it to the trainer, which raises it there
-            conn.send((False, f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
-        else:
-            conn.send((True, result))
+                conn.send((True, result))
+    except (EOFError, ConnectionError):  # the trainer is gone (killed) mid-receive or -send: end quietly
+        env.close()
 
 
 class EnvProcess:
