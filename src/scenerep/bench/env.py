@@ -22,8 +22,7 @@ def bench_env(scenarios: list[str] | None, backend: str = "highway", steps: int 
     rows = {}
     print(f"{'scenario':<14}{'vehicles':>9}{'env steps/s':>13}{'sim steps/s':>13}{'ratio':>7}{'state %':>9}")
     for name in scenarios or PAPER_SCENARIOS:
-        env = ScenarioEnv(scenario=name, backend=backend,
-                          backend_kwargs={"flow_scale": flow_scale} if flow_scale != 1.0 else None)
+        env = ScenarioEnv(scenario=name, backend=backend, backend_kwargs={"flow_scale": flow_scale})
         rng = np.random.default_rng(0)
         full = sim = state = 0.0
         counted = 0
