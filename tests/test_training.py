@@ -37,6 +37,7 @@ def test_every_preset_trains_and_writes_a_run(tmp_path, preset):
     assert [int(r["step"]) for r in rows] == [40, 80, 120]
     assert np.isfinite(float(rows[-1]["loss_critic"]))  # updates really happened
     assert (preset.startswith("slt") or preset == "scenerep") == np.isfinite(float(rows[-1]["loss_slt"]))
+    assert float(rows[-1]["latent_std"]) > 0.0  # the collapse diagnostic is logged, and no collapse yet
     assert (run / "checkpoints" / "last" / "agent.pt").exists()
     assert any((run / "tensorboard").iterdir())
 
@@ -63,6 +64,29 @@ def test_resume_is_exact(tmp_path):
     for p, q in zip(a.actor.parameters(), b.actor.parameters()):
         assert torch.equal(p, q)
     assert torch.equal(a.log_alpha, b.log_alpha)
+
+
+def test_resume_drops_rows_after_the_checkpoint_and_keeps_old_columns(tmp_path):
+    """progress.csv after a resume has each step once, in order, in the columns the run
+    began with (here: a run begun by code that did not log `latent_std`)."""
+    torch.set_num_threads(1)
+    cfg = TrainConfig(agent="mst", scenario="overtake", steps=200, seed=0, log_every=40,
+                      checkpoint_every=1, threads=1)
+    c = Trainer(cfg, AgentConfig(**TINY), tmp_path / "cut", progress=False).train(stop_after_episodes=2)
+    path = tmp_path / "cut" / "progress.csv"
+    rows = list(csv.DictReader(path.read_text().splitlines()))
+    old_fields = [k for k in rows[0] if k != "latent_std"]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, old_fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+        w.writerow({**rows[-1], "step": str(c.step + 1)})  # logged after the checkpoint, before the kill
+    Trainer(cfg, AgentConfig(**TINY), tmp_path / "cut", resume=True, progress=False).train()
+    lines = path.read_text().splitlines()
+    header = next(csv.reader(lines))
+    steps = [int(r["step"]) for r in csv.DictReader(lines)]
+    assert header == old_fields
+    assert steps == list(range(40, 201, 40))
 
 
 def test_seeded_runs_are_identical_and_seeds_differ(tmp_path):

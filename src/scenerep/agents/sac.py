@@ -95,6 +95,16 @@ def state_config_from_space(obs_space: gym.spaces.Dict) -> StateConfig:
     return StateConfig(n_neighbours=n1 - 1, history_steps=t_h, num_routes=n_k, route_points=t_k)
 
 
+def latent_spread(h_BD: Tensor) -> Tensor:
+    """Mean over latent dimensions of each dimension's standard deviation across the batch.
+
+    A collapse diagnostic, logged as `latent_std`: a representation that maps different
+    states to the same latent (what a similarity loss alone would reach) drives it to 0.
+    """
+    h = h_BD.detach().float()
+    return h.std(dim=0, correction=0).mean()
+
+
 def _polyak_(target: nn.Module, online: nn.Module, tau: float) -> None:
     """theta_bar <- (1 - tau) theta_bar + tau theta, in place."""
     t_params = list(target.parameters())
@@ -296,7 +306,8 @@ class SceneRepAgent:
                     h_prime.float(),  # h_{t+1}..h_{t+Tf}, view 2
                     batch.future_mask[:, 1 : Tf + 1],
                 )
-        stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2B1.detach().mean()}
+        stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2B1.detach().mean(),
+                 "latent_std": latent_spread(h_t)}
         return UpdateLosses(loss_critic, loss_actor, loss_alpha, loss_slt, stats)
 
     def _drq_losses(self, batch: ReplayBatch) -> UpdateLosses:
@@ -328,14 +339,16 @@ class SceneRepAgent:
             q_pi = self.critic(h_sg, a_pi).min(0).values
             loss_actor = (alpha * logp_pi - q_pi).mean()
             loss_alpha = -(self.log_alpha.exp() * (logp_pi.detach() + cfg.target_entropy)).mean()
-        stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2X1.detach().mean()}
+        stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2X1.detach().mean(),
+                 "latent_std": latent_spread(h_t[:B])}
         return UpdateLosses(loss_critic, loss_actor, loss_alpha, None, stats)
 
     def update(self, batch: ReplayBatch) -> dict[str, float]:
         """One gradient step of every optimiser; returns named losses and statistics.
 
         Keys: loss_critic, loss_actor, loss_alpha, loss_slt (only with an SLT), alpha,
-        entropy, q_mean, grad_norm_{critic,actor[,slt]} (pre-clip norms).
+        entropy, q_mean, latent_std (see `latent_spread`), grad_norm_{critic,actor[,slt]}
+        (pre-clip norms).
         """
         cfg = self.config
         losses = self.compute_losses(batch)

@@ -161,6 +161,8 @@ class Trainer:
         if new_file:
             with open(progress_path, "w", newline="") as f:
                 csv.writer(f).writerow(self.progress_fields)
+        else:
+            self._trim_progress(progress_path)
         bar = None
         if self.progress and sys.stderr.isatty():
             from tqdm import tqdm
@@ -269,7 +271,7 @@ class Trainer:
         if "alpha" in row and math.isnan(row["alpha"]):
             row["alpha"] = self.agent.alpha
         with open(path, "a", newline="") as f:
-            csv.writer(f).writerow([row[k] for k in self.progress_fields])
+            csv.writer(f).writerow([row.get(k, math.nan) for k in self.progress_fields])
         for k, v in row.items():
             if k not in ("step",) and not (isinstance(v, float) and math.isnan(v)):
                 writer.add_scalar(f"train/{k}", v, c.step)
@@ -297,6 +299,24 @@ class Trainer:
         meta = {"counters": asdict(self.counters), "kind": name}
         write_checkpoint_dir(self.ckpt_dir, name, self.learner.state_dict(), self.full_config(), meta,
                              self.learner.save_data if with_replay else None)
+
+    def _trim_progress(self, path: Path) -> None:
+        """On resume: drop the rows logged after the checkpoint (the resumed run logs those
+        steps again), and keep the file's columns (a run begun by older code may lack new
+        ones). Rewritten atomically."""
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+        if not rows:
+            return
+        self.progress_fields = tuple(rows[0])
+        step_col = rows[0].index("step") if "step" in rows[0] else None
+        kept = [r for r in rows[1:] if step_col is None or not r or int(r[step_col]) <= self.counters.step]
+        if len(kept) == len(rows) - 1:
+            return
+        tmp = path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            csv.writer(f).writerows([rows[0], *kept])
+        os.replace(tmp, path)
 
     def _load_last(self) -> None:
         d = last_checkpoint_dir(self.ckpt_dir)
