@@ -6,6 +6,8 @@ import pytest
 
 from scenerep.backends.highway.traffic import TrafficVehicle
 from scenerep.envs.scenario_env import ScenarioEnv
+from scenerep.scenarios.catalog import get_scenario, with_drivers
+from scenerep.training.runs import parse_drivers
 
 
 @pytest.fixture
@@ -90,3 +92,42 @@ def test_an_unknown_junction_model_is_named_with_the_valid_ones():
 def test_a_setting_the_backend_does_not_have_is_named_with_its_settings():
     with pytest.raises(ValueError, match="backend 'highway' has no setting 'lights'; its settings: flow_scale, junctions"):
         ScenarioEnv("left_turn", backend_kwargs={"lights": True})
+
+
+def _ignore_probs(env: ScenarioEnv) -> list[float]:
+    env.reset(seed=0)  # traffic has run its warm-up
+    return [v.params.ignore_foe_prob for v in env.backend.road.vehicles
+            if isinstance(v, TrafficVehicle) and v.params is not None]
+
+
+def test_driver_overrides_reach_the_traffic_of_the_named_split_only():
+    """`drivers` (the CLI's --drivers) replaces ranges of one split's driver distribution,
+    for calibration sweeps; the catalog's scenario and the other split are untouched."""
+    spec = get_scenario("left_turn")
+    forced = _ignore_probs(ScenarioEnv("left_turn", backend_kwargs={"drivers": {"ignore_foe_prob": [1.0, 1.0]}}))
+    default = _ignore_probs(ScenarioEnv("left_turn"))
+    assert forced and all(p == 1.0 for p in forced)
+    assert default and not all(p == 1.0 for p in default)
+    new = with_drivers(spec, "train", {"ignore_foe_prob": (0.5, 1.0), "sigma": 0.0})
+    assert new.splits["train"].drivers.ignore_foe_prob == (0.5, 1.0) and new.splits["train"].drivers.sigma == 0.0
+    assert new.splits["train"].drivers.min_gap == spec.splits["train"].drivers.min_gap
+    assert new.splits["test"] == spec.splits["test"]
+    assert new.episode_seed("train", 3) == spec.episode_seed("train", 3)
+    assert spec.splits["train"].drivers.ignore_foe_prob == (0.0, 1.0)
+
+
+@pytest.mark.parametrize(("drivers", "message"), [
+    ({"courage": (0.0, 1.0)}, "unknown driver setting 'courage'; valid: speed_factor, .*sigma"),
+    ({"ignore_foe_prob": (0.9, 0.1)}, "takes a range \\(low, high\\) with low <= high"),
+    ({"ignore_foe_prob": 1.0}, "takes a range"),
+    ({"sigma": (0.1, 0.2)}, "'sigma' takes one number"),
+])
+def test_bad_driver_overrides_are_named(drivers, message):
+    with pytest.raises(ValueError, match=message):
+        ScenarioEnv("left_turn", backend_kwargs={"drivers": drivers})
+
+
+def test_drivers_option_parses_ranges_and_numbers():
+    assert parse_drivers(["ignore_foe_prob=0.8,1", "sigma=0.2"]) == {"ignore_foe_prob": [0.8, 1.0], "sigma": 0.2}
+    with pytest.raises(ValueError, match="FIELD=LOW,HIGH"):
+        parse_drivers(["ignore_foe_prob"])

@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("scenarios", help="list the scenarios and backends")
     s.set_defaults(func=cmd_scenarios)
 
-    from scenerep.training.runs import add_junctions_argument, add_train_arguments
+    from scenerep.training.runs import add_traffic_arguments, add_train_arguments
 
     e = sub.add_parser("evaluate", help="evaluate an agent on a scenario split")
     e.add_argument("--agent", type=_agent, help="a rule-based agent (rdm, careful)")
@@ -201,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--render", type=int, default=0, metavar="N", help="write N episode videos (GIF)")
     e.add_argument("--flow-scale", type=float, default=None, help="multiply the scenario's traffic flows "
                    "(default: 1, or the run's)")
-    add_junctions_argument(e)
+    add_traffic_arguments(e)
     e.add_argument("--n-neighbours", type=int, default=None,
                    help="rule-based agents: observe this many nearest neighbours (default 5, Table II)")
     e.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))

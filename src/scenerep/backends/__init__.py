@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 from scenerep.backends.base import SimBackend
-from scenerep.scenarios.catalog import ScenarioSpec
+from scenerep.scenarios.catalog import ScenarioSpec, with_drivers
 
 BACKENDS = ("highway", "smarts")
 
 
-def make_backend(name: str, scenario: ScenarioSpec, split: str, **kwargs) -> SimBackend:
-    """Build backend `name` for a scenario and split (simulators are imported lazily)."""
+def make_backend(name: str, scenario: ScenarioSpec, split: str, drivers: dict | None = None, **kwargs) -> SimBackend:
+    """Build backend `name` for a scenario and split (simulators are imported lazily).
+
+    `drivers` overrides parts of the split's driver distribution (see `with_drivers`); it
+    is a setting of every backend, applied to the scenario before the backend sees it.
+    """
+    if drivers:
+        scenario = with_drivers(scenario, split, drivers)
     if name == "highway":
         from scenerep.backends.highway.backend import HighwayBackend
 
@@ -36,6 +42,7 @@ def _check_options(cls: type, name: str, kwargs: dict) -> None:
     import inspect
 
     valid = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "scenario", "split")]
+    valid.append("drivers")
     unknown = sorted(set(kwargs) - set(valid))
     if unknown:
         raise ValueError(f"backend {name!r} has no setting {', '.join(map(repr, unknown))}; "

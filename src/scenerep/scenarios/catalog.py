@@ -8,7 +8,8 @@ backend's module and in the README.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
 
 SPLITS = ("train", "test")
 SIM_DT = 0.1  # s: the paper's simulation interval
@@ -153,3 +154,34 @@ def get_scenario(name: str) -> ScenarioSpec:
         raise ValueError(
             f"unknown scenario {name!r}; valid scenarios: {', '.join(SCENARIOS)}"
         ) from None
+
+
+def driver_range_fields() -> tuple[str, ...]:
+    """The `DriverDistribution` fields that are (low, high) ranges."""
+    return tuple(f.name for f in fields(DriverDistribution) if f.name != "sigma")
+
+
+def with_drivers(spec: ScenarioSpec, split: str, drivers: Mapping[str, Sequence[float] | float]) -> ScenarioSpec:
+    """`spec` with some of `split`'s driver distribution replaced, for calibration sweeps.
+
+    `drivers` maps a range field (e.g. `ignore_foe_prob`) to (low, high), or `sigma` to a
+    number. The split's episode seeds stay the same, so a sweep compares like with like.
+    """
+    if split not in spec.splits:
+        raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(spec.splits)}")
+    ranges = driver_range_fields()
+    changes: dict[str, tuple[float, float] | float] = {}
+    for name, value in drivers.items():
+        if name == "sigma":
+            if isinstance(value, Sequence) or float(value) < 0.0:
+                raise ValueError(f"driver setting 'sigma' takes one number >= 0, got {value!r}")
+            changes[name] = float(value)
+        elif name in ranges:
+            if not isinstance(value, Sequence) or len(value) != 2 or float(value[0]) > float(value[1]):
+                raise ValueError(f"driver setting {name!r} takes a range (low, high) with low <= high, got {value!r}")
+            changes[name] = (float(value[0]), float(value[1]))
+        else:
+            raise ValueError(f"unknown driver setting {name!r}; valid: {', '.join((*ranges, 'sigma'))}")
+    old = spec.splits[split]
+    splits = {**spec.splits, split: replace(old, drivers=replace(old.drivers, **changes))}
+    return replace(spec, splits=splits)

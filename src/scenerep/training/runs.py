@@ -76,6 +76,29 @@ def add_junctions_argument(parser: argparse.ArgumentParser) -> None:
                              "before commit c49fb41, to reproduce the runs made on it)")
 
 
+def add_traffic_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--junctions` and `--drivers`: the traffic settings beyond `--flow-scale`."""
+    add_junctions_argument(parser)
+    parser.add_argument("--drivers", action="append", metavar="FIELD=LOW,HIGH", default=None,
+                        help="replace a range of the split's driver distribution (repeatable), e.g. "
+                             "ignore_foe_prob=0.8,1.0 or sigma=0.2: for calibration sweeps")
+
+
+def parse_drivers(items: list[str]) -> dict[str, list[float] | float]:
+    """`["ignore_foe_prob=0.8,1.0", "sigma=0.2"]` -> {"ignore_foe_prob": [0.8, 1.0], "sigma": 0.2}."""
+    out: dict[str, list[float] | float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            numbers = [float(v) for v in value.split(",")] if sep else []
+        except ValueError:
+            numbers = []
+        if not numbers or len(numbers) > 2:
+            raise ValueError(f"--drivers takes FIELD=LOW,HIGH (or sigma=VALUE), got {item!r}")
+        out[name.strip()] = numbers[0] if len(numbers) == 1 else numbers
+    return out
+
+
 def backend_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """Backend settings given on the command line (only those given)."""
     kw: dict[str, Any] = {}
@@ -83,6 +106,8 @@ def backend_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
         kw["flow_scale"] = args.flow_scale
     if getattr(args, "junctions", None) is not None:
         kw["junctions"] = args.junctions
+    if getattr(args, "drivers", None):
+        kw["drivers"] = parse_drivers(args.drivers)
     return kw
 
 
@@ -97,7 +122,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run folder (config.json, progress.csv, checkpoints/)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--flow-scale", type=float, default=None, help="multiply the scenario's traffic flows")
-    add_junctions_argument(parser)
+    add_traffic_arguments(parser)
     parser.add_argument("--dataset", default=None, help="dt: episode dataset from `scenerep collect`")
     _add_dataclass_options(parser, TrainConfig, _MANUAL, "run")
     seen: set[str] = set()
