@@ -131,3 +131,22 @@ def test_drivers_option_parses_ranges_and_numbers():
     assert parse_drivers(["ignore_foe_prob=0.8,1", "sigma=0.2"]) == {"ignore_foe_prob": [0.8, 1.0], "sigma": 0.2}
     with pytest.raises(ValueError, match="FIELD=LOW,HIGH"):
         parse_drivers(["ignore_foe_prob"])
+
+
+def test_vehicle_ids_do_not_come_from_memory_addresses(monkeypatch):
+    """Vehicle ids are the scene state's track keys: a car spawned into the memory of a car
+    that left (the same Python `id()`) must not take over its id and history. Here every
+    object "has" the same address; ids must still be unique and stable."""
+    import scenerep.backends.highway.backend as backend_module
+
+    env = ScenarioEnv("left_turn")
+    env.reset(seed=0)
+    before = env.backend.vehicles().ids.tolist()
+    monkeypatch.setattr(backend_module, "id", lambda obj: 12345, raising=False)
+    env.backend.step()
+    cars = env.backend.road.vehicles
+    cars.append(TrafficVehicle(env.backend.road, cars[1].position.copy(), cars[1].heading, 5.0))
+    after = env.backend.vehicles().ids.tolist()
+    assert len(set(after)) == len(after) and after[-1] not in before
+    kept = [v for v in before if v in after]
+    assert kept and after[: len(kept)] == kept  # the cars still there keep their ids

@@ -20,6 +20,7 @@ from scenerep.scenarios.catalog import SIM_DT, ScenarioSpec
 from scenerep.scene.lane_graph import Lane, LaneGraph, wrap_to_pi
 
 FLIP = np.array([1.0, -1.0])
+VEHICLE_ID_ATTR = "scenerep_id"  # attribute holding a vehicle's stable id (ego 0, traffic from 1)
 
 
 def lane_key(index: tuple[str, str, int]) -> str:
@@ -171,7 +172,6 @@ class HighwayBackend:
                                  self.layout.junction_roads, self.junctions)
         self.driver_types = DriverParams.sample_types(self.drivers, rng)
         self._arrival = [rng.exponential(3600.0 / f.rate) if f.rate > 0 else np.inf for f in self.layout.flows]
-        self._ids: dict[int, int] = {}
         self._next_id = 1
         self.time = 0.0
         # Traffic builds up before the ego enters.
@@ -214,7 +214,7 @@ class HighwayBackend:
         ego.plan_route_to(self.layout.ego_destination)
         self.road.vehicles.insert(0, ego)
         self.road.ego = ego
-        self._ids[id(ego)] = 0
+        setattr(ego, VEHICLE_ID_ATTR, 0)
         self.ego = ego
 
     def _add_slow_vehicle(self, lane_idx, s, speed) -> None:
@@ -286,10 +286,14 @@ class HighwayBackend:
         vs = self.road.vehicles
         ids = []
         for v in vs:
-            if id(v) not in self._ids:
-                self._ids[id(v)] = self._next_id
+            # The id lives on the vehicle object: a Python id() of a car that left may be
+            # reused by a car spawned in the same step, which would inherit its history.
+            vid = getattr(v, VEHICLE_ID_ATTR, None)
+            if vid is None:
+                vid = self._next_id
                 self._next_id += 1
-            ids.append(self._ids[id(v)])
+                setattr(v, VEHICLE_ID_ATTR, vid)
+            ids.append(vid)
         pos = np.array([v.position for v in vs]) * FLIP
         vel = np.array([v.velocity for v in vs]) * FLIP
         heading = wrap_to_pi(-np.array([v.heading for v in vs]))
