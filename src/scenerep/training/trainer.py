@@ -309,8 +309,8 @@ class Trainer:
         if not rows:
             return
         self.progress_fields = tuple(rows[0])
-        step_col = rows[0].index("step") if "step" in rows[0] else None
-        kept = [r for r in rows[1:] if step_col is None or not r or int(r[step_col]) <= self.counters.step]
+        step_col = rows[0].index("step")
+        kept = [r for r in rows[1:] if r and int(r[step_col]) <= self.counters.step]
         if len(kept) == len(rows) - 1:
             return
         tmp = path.with_suffix(".csv.tmp")
