@@ -208,3 +208,18 @@ def test_bench_learner_smoke(tmp_path):
     for key in ("full_update_ms", "mlp_sac_update_ms", "ratio", "replay_bytes_per_transition"):
         assert res[key] > 0
     assert (tmp_path / "bench.json").exists()
+
+
+def test_slt_target_spread_tells_varied_targets_from_collapsed_ones():
+    """`slt_z_std` is about 1/sqrt(D) for varied unit targets and 0 when the projector maps
+    every latent to one direction (the collapse a stop-gradient cosine loss can fall into)."""
+    from scenerep.models.slt import SequentialLatentTransformer
+
+    torch.manual_seed(0)
+    slt = SequentialLatentTransformer(latent_dim=64, projector_hidden=128)
+    h_BTD = torch.randn(256, 3, 64)
+    varied = float(slt.target_spread(h_BTD))
+    assert 0.5 / 64**0.5 < varied < 1.5 / 64**0.5
+    with torch.no_grad():  # collapse: zero weights in the last layer, the bias alone remains
+        slt.projector[-1].weight.zero_()
+    assert float(slt.target_spread(h_BTD)) < 1e-6

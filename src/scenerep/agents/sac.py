@@ -308,6 +308,8 @@ class SceneRepAgent:
                 )
         stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2B1.detach().mean(),
                  "latent_std": latent_spread(h_t)}
+        if self.slt is not None:
+            stats["slt_z_std"] = self.slt.target_spread(h_prime.float())
         return UpdateLosses(loss_critic, loss_actor, loss_alpha, loss_slt, stats)
 
     def _drq_losses(self, batch: ReplayBatch) -> UpdateLosses:
@@ -347,8 +349,8 @@ class SceneRepAgent:
         """One gradient step of every optimiser; returns named losses and statistics.
 
         Keys: loss_critic, loss_actor, loss_alpha, loss_slt (only with an SLT), alpha,
-        entropy, q_mean, latent_std (see `latent_spread`), grad_norm_{critic,actor[,slt]}
-        (pre-clip norms).
+        entropy, q_mean, latent_std (see `latent_spread`), slt_z_std (only with an SLT, see
+        `SequentialLatentTransformer.target_spread`), grad_norm_{critic,actor[,slt]} (pre-clip norms).
         """
         cfg = self.config
         losses = self.compute_losses(batch)

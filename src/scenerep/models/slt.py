@@ -102,3 +102,16 @@ class SequentialLatentTransformer(nn.Module):
         neg_cos_BT = -F.cosine_similarity(z_hat_BTD, z_BTD, dim=-1)
         valid = valid_BT.to(neg_cos_BT.dtype)
         return (neg_cos_BT * valid).sum() / valid.sum().clamp_min(1.0)
+
+    @torch.no_grad()
+    def target_spread(self, target_latents_BTD: Tensor) -> Tensor:
+        """Spread of the unit-normalised targets z / |z| across the batch: the mean over
+        dimensions of each dimension's standard deviation (SimSiam's collapse measure).
+
+        About 1/sqrt(D) when the targets point in varied directions, 0 when Theta maps
+        every state to one direction: a collapsed target makes -cos reach -1 without the
+        encoder having to carry any information about the future, so logging it tells a
+        solved prediction task from a trivial one.
+        """
+        z_ND = F.normalize(self.projector(target_latents_BTD.detach()).flatten(0, -2).float(), dim=-1)
+        return z_ND.std(dim=0, correction=0).mean()

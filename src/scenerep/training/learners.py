@@ -55,7 +55,7 @@ class Learner(Protocol):
     def load_data(self, directory: Path) -> None: ...
 
 
-SAC_LOSS_KEYS = ("loss_critic", "loss_actor", "loss_alpha", "loss_slt", "alpha", "entropy", "q_mean", "latent_std")
+SAC_LOSS_KEYS = ("loss_critic", "loss_actor", "loss_alpha", "loss_slt", "alpha", "entropy", "q_mean", "latent_std", "slt_z_std")
 
 
 class OffPolicyLearner:
