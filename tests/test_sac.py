@@ -221,5 +221,51 @@ def test_slt_target_spread_tells_varied_targets_from_collapsed_ones():
     varied = float(slt.target_spread(h_BTD))
     assert 0.5 / 64**0.5 < varied < 1.5 / 64**0.5
     with torch.no_grad():  # collapse: zero weights in the last layer, the bias alone remains
-        slt.projector[-1].weight.zero_()
+        slt.projector.net[3].weight.zero_()
     assert float(slt.target_spread(h_BTD)) < 1e-6
+
+
+def test_projector_batchnorm_removes_the_direction_all_targets_share():
+    """Latents that are alike up to small per-state differences (as at initialisation) give
+    near-collapsed targets through the plain projector, and spread ones through SimSiam's
+    batch-normalised projector, which a state-blind prediction can no longer match."""
+    from scenerep.models.slt import SequentialLatentTransformer
+
+    torch.manual_seed(0)
+    h_BTD = torch.randn(64) + 0.05 * torch.randn(128, 3, 64)
+    plain = SequentialLatentTransformer(latent_dim=64, projector_hidden=128)
+    bn = SequentialLatentTransformer(latent_dim=64, projector_hidden=128, projector_batchnorm=True)
+    assert float(plain.target_spread(h_BTD)) < 0.3 / 64**0.5
+    assert float(bn.target_spread(h_BTD)) > 0.7 / 64**0.5
+
+    def blind_cos(slt) -> float:  # cosine a state-blind prediction (the mean target) reaches
+        with torch.no_grad():
+            z = slt.projector(h_BTD).flatten(0, 1)
+        return float(torch.nn.functional.cosine_similarity(z, z.mean(0, keepdim=True)).mean())
+
+    assert blind_cos(plain) > 0.9 and blind_cos(bn) < 0.5
+    actions, valid = torch.zeros(128, 3, 2), torch.ones(128, 3, dtype=torch.bool)
+    loss, spread = bn.loss(h_BTD, actions, h_BTD, valid, return_spread=True)
+    assert torch.isfinite(loss) and abs(float(spread) - float(bn.target_spread(h_BTD))) < 0.05 / 64**0.5
+
+
+def test_projector_batchnorm_agent_trains_saves_and_loads(batches, tmp_path):
+    """With the BatchNorm projector the SLT loss still moves only encoder and SLT, and the
+    agent (BatchNorm buffers included) saves and loads to identical further updates."""
+    ag = agent(slt_projector_batchnorm=True)
+    losses = ag.compute_losses(batches[0])
+    assert grads_reach(losses.slt, ag.encoder) and grads_reach(losses.slt, ag.slt.projector)
+    assert not grads_reach(losses.slt, ag.critic) and not grads_reach(losses.slt, ag.actor)
+    out = ag.update(batches[0])
+    assert np.isfinite(out["loss_slt"]) and out["slt_z_std"] > 0
+    torch.save(ag.state_dict(), tmp_path / "a.pt")
+    other = agent(seed=1, slt_projector_batchnorm=True)
+    other.load_state_dict(torch.load(tmp_path / "a.pt", weights_only=True))
+    for (name, a), b in zip(ag.slt.state_dict().items(), other.slt.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert ag.update(batches[1]) == other.update(batches[1])
+
+
+def test_projector_batchnorm_needs_two_rows():
+    with pytest.raises(ValueError, match="slt_projector_batchnorm"):
+        AgentConfig(slt_projector_batchnorm=True, batch_size=1, slt_horizon=1)

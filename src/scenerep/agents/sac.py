@@ -167,7 +167,8 @@ class SceneRepAgent:
             ).to(self.device)
             self.slt = (
                 SequentialLatentTransformer(
-                    cfg.width, ACTION_DIM, cfg.slt_horizon, cfg.heads, cfg.slt_projector_hidden
+                    cfg.width, ACTION_DIM, cfg.slt_horizon, cfg.heads, cfg.slt_projector_hidden,
+                    cfg.slt_projector_batchnorm,
                 ).to(self.device)
                 if self.use_slt
                 else None
@@ -300,16 +301,17 @@ class SceneRepAgent:
             loss_slt = None
             if self.slt is not None:
                 latents = h_t[:, None] if h_mid is None else torch.cat((h_t[:, None], h_mid), 1)
-                loss_slt = self.slt.loss(
+                loss_slt, z_spread = self.slt.loss(
                     latents.float(),  # h_t..h_{t+Tf-1}
                     batch.future_action[:, :Tf],  # a_t..a_{t+Tf-1}
                     h_prime.float(),  # h_{t+1}..h_{t+Tf}, view 2
                     batch.future_mask[:, 1 : Tf + 1],
+                    return_spread=True,
                 )
         stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2B1.detach().mean(),
                  "latent_std": latent_spread(h_t)}
         if self.slt is not None:
-            stats["slt_z_std"] = self.slt.target_spread(h_prime.float())
+            stats["slt_z_std"] = z_spread
         return UpdateLosses(loss_critic, loss_actor, loss_alpha, loss_slt, stats)
 
     def _drq_losses(self, batch: ReplayBatch) -> UpdateLosses:

@@ -20,6 +20,13 @@ Other choices where the paper is silent: one pre-LayerNorm decoder block (causal
 self-attention + feed-forward, residuals) like the authors' single causal layer, with a
 learned step embedding (order inside the horizon; the MST itself has none); Theta is
 Linear-ReLU-Linear with hidden `projector_hidden` (authors: 2 x width); P is one Linear.
+
+Optional (`projector_batchnorm`, off by default as in the paper and the authors' code):
+SimSiam's BatchNorm after both projector layers. Without it the targets z share one
+dominant direction (the latents of different states are alike early on), so -cos is
+near -1 from the first updates whatever the encoder carries about the future; batch
+normalisation takes that common part out, leaving the per-state variation to be predicted.
+`target_spread` (logged as `slt_z_std`) measures which regime a run is in.
 """
 
 from __future__ import annotations
@@ -60,6 +67,21 @@ class TransitionModel(nn.Module):
         return self.head(self.norm_out(x_BTD))
 
 
+class Projector(nn.Module):
+    """Theta: Linear-ReLU-Linear over the last dimension, with optional BatchNorm after each
+    Linear (SimSiam); any leading dimensions are flattened for the batch statistics."""
+
+    def __init__(self, latent_dim: int, hidden: int, batchnorm: bool = False) -> None:
+        super().__init__()
+        norm = (lambda n: nn.BatchNorm1d(n)) if batchnorm else (lambda n: nn.Identity())
+        self.net = nn.Sequential(
+            nn.Linear(latent_dim, hidden), norm(hidden), nn.ReLU(), nn.Linear(hidden, latent_dim), norm(latent_dim)
+        )
+
+    def forward(self, h_XD: Tensor) -> Tensor:
+        return self.net(h_XD.reshape(-1, h_XD.shape[-1])).reshape(*h_XD.shape[:-1], -1)
+
+
 class SequentialLatentTransformer(nn.Module):
     """Transition model T, projector Theta and predictor P, with the similarity loss."""
 
@@ -70,15 +92,14 @@ class SequentialLatentTransformer(nn.Module):
         horizon: int = 3,
         heads: int = 2,
         projector_hidden: int = 128,
+        projector_batchnorm: bool = False,
     ) -> None:
         super().__init__()
         if horizon < 1:
             raise ValueError(f"SLT horizon must be >= 1, got {horizon}")
         self.horizon = horizon
         self.transition_model = TransitionModel(latent_dim, action_dim, horizon, heads)
-        self.projector = nn.Sequential(
-            nn.Linear(latent_dim, projector_hidden), nn.ReLU(), nn.Linear(projector_hidden, latent_dim)
-        )
+        self.projector = Projector(latent_dim, projector_hidden, projector_batchnorm)
         self.predictor = nn.Linear(latent_dim, latent_dim)
 
     def loss(
@@ -87,8 +108,10 @@ class SequentialLatentTransformer(nn.Module):
         actions_BTA: Tensor,
         target_latents_BTD: Tensor,
         valid_BT: Tensor,
-    ) -> Tensor:
-        """L_glb (Eq. 14) averaged over valid horizon steps.
+        return_spread: bool = False,
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """L_glb (Eq. 14) averaged over valid horizon steps (and, with `return_spread`,
+        the `target_spread` of this batch's targets, from the same projection).
 
         latents_BTD: h_t..h_{t+T_f-1} of view 1 (with gradient, into the encoder);
         actions_BTA: a_t..a_{t+T_f-1}; target_latents_BTD: h_{t+1}..h_{t+T_f} of view 2
@@ -101,7 +124,8 @@ class SequentialLatentTransformer(nn.Module):
             z_BTD = self.projector(target_latents_BTD.detach())  # z = sg(Theta(h'))
         neg_cos_BT = -F.cosine_similarity(z_hat_BTD, z_BTD, dim=-1)
         valid = valid_BT.to(neg_cos_BT.dtype)
-        return (neg_cos_BT * valid).sum() / valid.sum().clamp_min(1.0)
+        loss = (neg_cos_BT * valid).sum() / valid.sum().clamp_min(1.0)
+        return (loss, _unit_spread(z_BTD)) if return_spread else loss
 
     @torch.no_grad()
     def target_spread(self, target_latents_BTD: Tensor) -> Tensor:
@@ -113,5 +137,9 @@ class SequentialLatentTransformer(nn.Module):
         encoder having to carry any information about the future, so logging it tells a
         solved prediction task from a trivial one.
         """
-        z_ND = F.normalize(self.projector(target_latents_BTD.detach()).flatten(0, -2).float(), dim=-1)
-        return z_ND.std(dim=0, correction=0).mean()
+        return _unit_spread(self.projector(target_latents_BTD.detach()))
+
+
+def _unit_spread(z_XD: Tensor) -> Tensor:
+    z_ND = F.normalize(z_XD.detach().reshape(-1, z_XD.shape[-1]).float(), dim=-1)
+    return z_ND.std(dim=0, correction=0).mean()

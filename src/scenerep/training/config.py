@@ -74,6 +74,9 @@ class AgentConfig(DictConfig):
     """T_G = T_f: future steps predicted by the sequential latent transformer."""
     slt_projector_hidden: int = 128
     """Hidden width of the projector MLP Theta (authors: 2 x width)."""
+    slt_projector_batchnorm: bool = False
+    """BatchNorm after both layers of Theta (SimSiam's projector; not in the paper): removes
+    the direction all targets share, so the cosine loss is not near -1 by default."""
     slt_lr_scale: float = 1.0
     """The SLT optimiser's learning rate as a multiple of `lr` (1: the paper's one rate for
     all). Its Adam steps move the shared encoder as far as the critic's do, whatever the
@@ -107,6 +110,8 @@ class AgentConfig(DictConfig):
             raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
         if self.slt_horizon < 0:
             raise ValueError(f"slt_horizon must be >= 0, got {self.slt_horizon}")
+        if self.slt_projector_batchnorm and self.batch_size * max(self.slt_horizon, 1) < 2:
+            raise ValueError("slt_projector_batchnorm needs batch_size x slt_horizon >= 2 rows for batch statistics")
         if not self.slt_lr_scale > 0:
             raise ValueError(f"slt_lr_scale must be > 0, got {self.slt_lr_scale}")
         if self.image_pad < 0:
