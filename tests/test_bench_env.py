@@ -19,3 +19,15 @@ def test_bench_env_rows_and_flow_scale(capsys):
 def test_bench_env_rejects_bad_flow_scale():
     with pytest.raises(ValueError, match="flow_scale"):
         bench_env(["left_turn"], steps=1, flow_scale=0.0)
+
+
+def test_bench_env_frame_skip_times_k_simulation_steps_per_env_step():
+    """With frame skip 3 an env step holds 3 simulation steps: fewer env steps/s than at 1,
+    and the bare simulation is timed over the same 3 steps, so the ratio stays below 1."""
+    one = bench_env(["left_turn"], steps=15)["left_turn"]
+    three = bench_env(["left_turn"], steps=15, frame_skip=3)["left_turn"]
+    assert three["frame_skip"] == 3 and one["frame_skip"] == 1
+    assert three["env_steps_per_s"] < one["env_steps_per_s"]
+    assert 0.0 < three["ratio_env_over_sim"] < 1.0 and 0.0 < three["state_share_of_step"] < 1.0
+    with pytest.raises(ValueError, match="frame_skip"):
+        bench_env(["left_turn"], steps=1, frame_skip=0)

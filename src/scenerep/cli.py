@@ -83,7 +83,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "env":
         from scenerep.bench.env import bench_env
 
-        result = bench_env(args.scenario, args.backend, args.steps, args.flow_scale)
+        result = bench_env(args.scenario, args.backend, args.steps, args.flow_scale, args.frame_skip)
     else:
         from scenerep.bench.baselines import bench_baselines
         from scenerep.bench.learner import bench_learner
@@ -220,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=300, help="steps per scenario for `bench env`")
     b.add_argument("--flow-scale", type=float, default=1.0,
                    help="`bench env`: multiply the traffic flows (more vehicles on the road)")
+    b.add_argument("--frame-skip", type=int, default=1,
+                   help="`bench env`: simulation steps per env step (the training runs use 3)")
     b.add_argument("--threads", type=int, default=1,
                    help="torch threads for `bench learner` (1, as the trainer uses by default)")
     b.add_argument("--scenerep-only", action="store_true",
