@@ -221,8 +221,10 @@ def test_slt_target_spread_tells_varied_targets_from_collapsed_ones():
     varied = float(slt.target_spread(h_BTD))
     assert 0.5 / 64**0.5 < varied < 1.5 / 64**0.5
     with torch.no_grad():  # collapse: zero weights in the last layer, the bias alone remains
-        slt.projector.net[3].weight.zero_()
+        slt.projector[-1].weight.zero_()
     assert float(slt.target_spread(h_BTD)) < 1e-6
+    # the default projector keeps the parameter names of earlier checkpoints
+    assert sorted(slt.projector.state_dict()) == ["0.bias", "0.weight", "2.bias", "2.weight"]
 
 
 def test_projector_batchnorm_removes_the_direction_all_targets_share():

@@ -67,19 +67,21 @@ class TransitionModel(nn.Module):
         return self.head(self.norm_out(x_BTD))
 
 
-class Projector(nn.Module):
+class Projector(nn.Sequential):
     """Theta: Linear-ReLU-Linear over the last dimension, with optional BatchNorm after each
-    Linear (SimSiam); any leading dimensions are flattened for the batch statistics."""
+    Linear (SimSiam); any leading dimensions are flattened for the batch statistics.
+    Without BatchNorm its parameter names are those of the plain Sequential earlier
+    checkpoints hold."""
 
     def __init__(self, latent_dim: int, hidden: int, batchnorm: bool = False) -> None:
-        super().__init__()
-        norm = (lambda n: nn.BatchNorm1d(n)) if batchnorm else (lambda n: nn.Identity())
-        self.net = nn.Sequential(
-            nn.Linear(latent_dim, hidden), norm(hidden), nn.ReLU(), nn.Linear(hidden, latent_dim), norm(latent_dim)
-        )
+        if batchnorm:
+            super().__init__(nn.Linear(latent_dim, hidden), nn.BatchNorm1d(hidden), nn.ReLU(),
+                             nn.Linear(hidden, latent_dim), nn.BatchNorm1d(latent_dim))
+        else:
+            super().__init__(nn.Linear(latent_dim, hidden), nn.ReLU(), nn.Linear(hidden, latent_dim))
 
     def forward(self, h_XD: Tensor) -> Tensor:
-        return self.net(h_XD.reshape(-1, h_XD.shape[-1])).reshape(*h_XD.shape[:-1], -1)
+        return super().forward(h_XD.reshape(-1, h_XD.shape[-1])).reshape(*h_XD.shape[:-1], -1)
 
 
 class SequentialLatentTransformer(nn.Module):
