@@ -82,3 +82,57 @@ def test_window_table_compares_runs_at_equal_steps(tmp_path):
     with pytest.raises(ValueError, match="positive"):
         window_table([a], window=0)
     assert main(["progress", str(a), str(b), "--window", "1000"]) == 0
+
+
+def _evaluation(tmp_path, name, seed, success, which="best", record_run=True, **agent):
+    """A run folder with config.json and one evaluation of it (eval.json)."""
+    import json
+
+    from scenerep.analysis.curves import flat_settings
+
+    run = tmp_path / name
+    run.mkdir()
+    _config(run, **agent)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["train"]["seed"] = seed
+    (run / "config.json").write_text(json.dumps(cfg))
+    summary = {"agent": "mst", "scenario": "left_turn", "split": "test", "episodes": 50,
+               "success_rate": success, "collision_rate": 1 - success, "stagnation_rate": 0.0}
+    if record_run:
+        summary["run"] = {"seed": seed, "checkpoint": {"which": which, "step": 100}, "settings": flat_settings(cfg)}
+    ev = run / f"eval_test_{which}"
+    ev.mkdir()
+    (ev / "eval.json").write_text(json.dumps(summary))
+    return ev
+
+
+def test_seed_table_averages_over_seeds_and_keeps_variants_apart(tmp_path):
+    from scenerep.analysis.seeds import seed_table
+
+    evals = [_evaluation(tmp_path, "a0", 0, 0.8, init_alpha=0.1), _evaluation(tmp_path, "a1", 1, 0.6, init_alpha=0.1),
+             _evaluation(tmp_path, "b0", 0, 0.5, init_alpha=1.0)]
+    rows = seed_table(evals).splitlines()
+    assert "init_alpha" in rows[0] and len(rows) == 4  # header, rule, two variants
+    assert "| mst | left_turn | test | best | 0.1 | 0, 1 | 50 | 70 ± 14 | 80, 60 | 30 ± 14 | 0 ± 0 |" in rows
+    assert "| mst | left_turn | test | best | 1.0 | 0 | 50 | 50 | 50 | 50 | 0 |" in rows  # one seed: no std
+    assert main(["table", "--over-seeds", *map(str, evals)]) == 0
+
+
+def test_seed_table_refuses_a_seed_twice_and_reads_older_evaluations(tmp_path):
+    from scenerep.analysis.seeds import read_seed_result, seed_table
+
+    best = _evaluation(tmp_path, "a0", 0, 0.8)
+    last = _evaluation(tmp_path, "a0b", 0, 0.7, which="last")
+    assert len(seed_table([best, last]).splitlines()) == 4  # best and last are two rows
+    twin = _evaluation(tmp_path, "again", 0, 0.6)
+    with pytest.raises(ValueError, match="two evaluations of seed 0"):
+        seed_table([best, twin])
+    # An eval.json from before it named its run: seed and settings from the run folder above it.
+    old = read_seed_result(_evaluation(tmp_path, "old", 3, 0.5, record_run=False, init_alpha=0.1))
+    assert old.seed == 3 and old.checkpoint is None and old.settings["init_alpha"] == 0.1
+    # An option the older config lacks counts at its default: the same variant as a newer run.
+    newer = _evaluation(tmp_path, "new", 4, 0.9, init_alpha=0.1, slt_projector_batchnorm=False)
+    assert len(seed_table([old.path, newer]).splitlines()) == 4  # checkpoint '-' and 'best': two rows
+    assert "slt_projector_batchnorm" not in seed_table([old.path, newer])
+    with pytest.raises(ValueError, match="no eval.json"):
+        seed_table([tmp_path / "nowhere"])

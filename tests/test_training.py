@@ -134,6 +134,9 @@ def test_cli_train_evaluate_and_errors(tmp_path, capsys):
     # evaluated on the env the run trained on: its frame skip and its traffic settings
     assert summary["env"]["frame_skip"] == 2
     assert summary["env"]["backend_kwargs"] == {"flow_scale": 0.5, "junctions": "straight"}
+    # which run, seed and checkpoint it evaluated, for tables over seeds
+    assert summary["run"]["seed"] == 0 and summary["run"]["checkpoint"]["which"] == "last"
+    assert summary["run"]["checkpoint"]["step"] == 60 and summary["run"]["settings"]["frame_skip"] == 2
     # an option given to evaluate overrides the run's setting
     assert main(["evaluate", "--run", str(run), "--checkpoint", "last", "--episodes", "1", "--junctions", "route",
                  "--out", str(tmp_path / "ev2")]) == 0

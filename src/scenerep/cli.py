@@ -54,6 +54,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         env_kwargs = run_env_kwargs(run_cfg)
         env_kwargs["backend_kwargs"].update(backend_kwargs_from_args(args))
+        from scenerep.analysis.curves import flat_settings
+
+        run_info = {"seed": run_cfg["train"]["seed"], "checkpoint": run_cfg["checkpoint"],
+                    "settings": flat_settings(run_cfg)}
     else:
         if args.agent is None:
             print("error: give --agent NAME (rule-based) or --run RUN (a trained agent)", file=sys.stderr)
@@ -61,6 +65,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from scenerep.agents.registry import make_rule_based
 
         agent_name = args.agent
+        run_info = None
         scenario = args.scenario or "left_turn"
         backend = args.backend or "highway"
         env_kwargs["backend_kwargs"] = backend_kwargs_from_args(args)
@@ -72,7 +77,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else None
     summary = evaluate(make_policy, scenario, args.split, args.episodes, args.seed, out, backend,
-                       args.render, agent_name, env_kwargs)
+                       args.render, agent_name, env_kwargs, run_info=run_info)
     print(format_table(summary))
     if out is not None:
         print(f"wrote {out / 'eval.json'} and {out / 'episodes.csv'}")
@@ -104,6 +109,11 @@ def cmd_table(args: argparse.Namespace) -> int:
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise ValueError(f"no eval.json at: {', '.join(missing)}")
+    if args.over_seeds:
+        from scenerep.analysis.seeds import seed_table
+
+        print(seed_table(paths))
+        return 0
     print(markdown_table([json.loads(p.read_text()) for p in paths]))
     return 0
 
@@ -210,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     tb = sub.add_parser("table", help="Markdown table of evaluation results (eval.json files or their folders)")
     tb.add_argument("paths", nargs="+")
+    tb.add_argument("--over-seeds", action="store_true",
+                    help="one row per agent, scenario, split, checkpoint and differing setting: each rate's "
+                         "mean ± std over the training seeds, and every seed's success rate")
     tb.set_defaults(func=cmd_table)
 
     b = sub.add_parser("bench", help="speed benchmarks (print ratios measured in one run)")

@@ -140,11 +140,13 @@ def evaluate(
     agent_name: str = "agent",
     env_kwargs: dict | None = None,
     progress: bool = True,
+    run_info: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy on episodes 0..episodes-1 of a split; write the result files.
 
     `seed` seeds the policy's own randomness (numpy and torch); the episodes themselves
-    are fixed by the split.
+    are fixed by the split. `run_info` (a trained agent's training seed, checkpoint and
+    settings) goes into eval.json as `run`, so results can be grouped over seeds.
     """
     import torch
 
@@ -172,6 +174,8 @@ def evaluate(
     meta = {"scenario": scenario, "backend": backend, "agent": agent_name, "split": split, "seed": seed}
     summary = summarise(results, meta)
     summary["env"] = env_config  # frame skip, state sizes, backend settings: what was evaluated
+    if run_info is not None:
+        summary["run"] = run_info
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         with open(out / "episodes.csv", "w", newline="") as f:

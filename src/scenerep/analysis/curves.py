@@ -25,18 +25,22 @@ _LABEL_SECTIONS = ("train", "agent")
 _LABEL_SKIP = {"out", "device", "threads", "resume", "log_every", "checkpoint_every"}
 
 
-def _settings(run: Path) -> dict[str, object]:
+def flat_settings(config: dict) -> dict[str, object]:
+    """A run config's scalar train and agent settings, flattened (not where it ran or wrote)."""
+    flat: dict[str, object] = {}
+    for section in _LABEL_SECTIONS:
+        for key, value in (config.get(section) or {}).items():
+            if key not in _LABEL_SKIP and isinstance(value, (int, float, str, bool)):
+                flat[key] = value
+    return flat
+
+
+def run_settings(run: Path) -> dict[str, object]:
     """The run's scalar train and agent settings (flattened), from its config.json."""
     cfg_path = Path(run) / "config.json"
     if not cfg_path.exists():
         return {}
-    cfg = json.loads(cfg_path.read_text())
-    flat: dict[str, object] = {}
-    for section in _LABEL_SECTIONS:
-        for key, value in (cfg.get(section) or {}).items():
-            if key not in _LABEL_SKIP and isinstance(value, (int, float, str, bool)):
-                flat[key] = value
-    return flat
+    return flat_settings(json.loads(cfg_path.read_text()))
 
 
 def run_labels(runs: list[Path]) -> list[str]:
@@ -44,7 +48,7 @@ def run_labels(runs: list[Path]) -> list[str]:
     differs between the plotted runs (so two mst runs differing in `init_alpha` are told
     apart; a setting missing from an older run's config is not counted). A run without
     config.json is labelled by its folder name."""
-    settings = [_settings(r) for r in runs]
+    settings = [run_settings(r) for r in runs]
     keys = sorted({k for s in settings for k in s})
     with_config = [s for s in settings if s]
     differing = [k for k in keys if k not in ("agent", "scenario", "seed")
