@@ -271,3 +271,57 @@ def test_projector_batchnorm_agent_trains_saves_and_loads(batches, tmp_path):
 def test_projector_batchnorm_needs_two_rows():
     with pytest.raises(ValueError, match="slt_projector_batchnorm"):
         AgentConfig(slt_projector_batchnorm=True, batch_size=1, slt_horizon=1)
+
+
+def _slt_loss_at(ag, batch, state):
+    ag.generator.set_state(state)  # the same augmentation draws each time
+    return float(ag.compute_losses(batch).slt.detach())
+
+
+def test_momentum_slt_targets_come_from_the_target_networks(batches):
+    """`slt_target="momentum"`: the targets come from the target encoder and the momentum
+    projector (perturbing either changes the loss); `online` ignores the target encoder."""
+    for target in ("online", "momentum"):
+        ag = agent(slt_target=target)
+        state = ag.generator.get_state()
+        base = _slt_loss_at(ag, batches[0], state)
+        with torch.no_grad():
+            for p in ag.target_encoder.parameters():
+                p.add_(0.5 * torch.randn_like(p))
+        assert (_slt_loss_at(ag, batches[0], state) != base) == (target == "momentum"), target
+    ag = agent(slt_target="momentum")
+    state = ag.generator.get_state()
+    base = _slt_loss_at(ag, batches[0], state)
+    with torch.no_grad():
+        for p in ag.target_projector.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    assert _slt_loss_at(ag, batches[0], state) != base
+    # The loss still moves only encoder and SLT; the momentum copies take no gradient.
+    losses = ag.compute_losses(batches[0])
+    assert grads_reach(losses.slt, ag.encoder) and grads_reach(losses.slt, ag.slt.projector)
+    assert not grads_reach(losses.slt, ag.critic) and not grads_reach(losses.slt, ag.actor)
+    assert not any(p.requires_grad for p in ag.target_projector.parameters())
+    assert agent("mst", slt_target="momentum").target_projector is None  # no SLT, no copy
+
+
+def test_momentum_projector_follows_polyak_and_saves(batches, tmp_path):
+    ag = agent(slt_target="momentum")
+    assert all(torch.equal(a, b) for a, b in zip(ag.target_projector.parameters(), ag.slt.projector.parameters()))
+    ag.update(batches[0])
+    before = snapshot(ag.target_projector)
+    ag.update(batches[1])
+    tau = ag.config.tau
+    for n, p in ag.slt.projector.named_parameters():
+        expected = torch.add(before[n] * (1.0 - tau), p.detach(), alpha=tau)
+        assert torch.equal(dict(ag.target_projector.named_parameters())[n], expected), n
+    torch.save(ag.state_dict(), tmp_path / "a.pt")
+    other = agent(seed=1, slt_target="momentum")
+    other.load_state_dict(torch.load(tmp_path / "a.pt", weights_only=True))
+    assert ag.update(batches[2]) == other.update(batches[2])
+    with pytest.raises(ValueError, match="state has models"):  # an online-target agent cannot take it
+        agent(seed=1).load_state_dict(torch.load(tmp_path / "a.pt", weights_only=True))
+
+
+def test_unknown_slt_target_names_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown slt_target 'ema'; valid: online, momentum"):
+        AgentConfig(slt_target="ema")

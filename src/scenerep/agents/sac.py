@@ -175,6 +175,9 @@ class SceneRepAgent:
             )
         self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        # SLT targets from the target encoder and a momentum projector (SPR), if chosen.
+        self.target_projector = (copy.deepcopy(self.slt.projector).requires_grad_(False)
+                                 if self.slt is not None and cfg.slt_target == "momentum" else None)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=self.device, requires_grad=True)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed + 1)
@@ -202,6 +205,8 @@ class SceneRepAgent:
         }
         if self.slt is not None:
             mods["slt"] = self.slt
+        if self.target_projector is not None:
+            mods["target_projector"] = self.target_projector
         return mods
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
@@ -277,7 +282,8 @@ class SceneRepAgent:
             with torch.no_grad():
                 h_next = h_mid[:, 0].detach() if h_mid is not None else self.encoder(s_next)
                 h_bar_next = self.target_encoder(s_next)
-                h_prime = self.encoder(view2) if view2 is not None else None  # SLT targets [B, Tf, D]
+                target_encoder = self.target_encoder if self.target_projector is not None else self.encoder
+                h_prime = target_encoder(view2) if view2 is not None else None  # SLT targets [B, Tf, D]
 
             # ---- critic, Eq. 9-10 --------------------------------------------------------
             with torch.no_grad():
@@ -307,6 +313,7 @@ class SceneRepAgent:
                     h_prime.float(),  # h_{t+1}..h_{t+Tf}, view 2
                     batch.future_mask[:, 1 : Tf + 1],
                     return_spread=True,
+                    target_projector=self.target_projector,
                 )
         stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2B1.detach().mean(),
                  "latent_std": latent_spread(h_t)}
@@ -389,6 +396,9 @@ class SceneRepAgent:
                 with torch.no_grad():
                     _polyak_(self.target_encoder, self.encoder, cfg.tau)
                     _polyak_(self.target_critic, self.critic, cfg.tau)
+            if name == "slt" and self.target_projector is not None:  # the projector moves in this step only
+                with torch.no_grad():
+                    _polyak_(self.target_projector, self.slt.projector, cfg.tau)
         self.num_updates += 1
 
         extra = {**losses.stats, **grad_norms}

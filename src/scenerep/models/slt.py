@@ -26,7 +26,9 @@ SimSiam's BatchNorm after both projector layers. Without it the targets z share 
 dominant direction (the latents of different states are alike early on), so -cos is
 near -1 from the first updates whatever the encoder carries about the future; batch
 normalisation takes that common part out, leaving the per-state variation to be predicted.
-`target_spread` (logged as `slt_z_std`) measures which regime a run is in.
+`target_spread` (logged as `slt_z_std`) measures which regime a run is in. The agent's
+other option against it (`slt_target="momentum"`, SPR / BYOL) takes the targets from the
+Polyak-averaged target encoder and a momentum copy of Theta, passed to `loss`.
 """
 
 from __future__ import annotations
@@ -111,6 +113,7 @@ class SequentialLatentTransformer(nn.Module):
         target_latents_BTD: Tensor,
         valid_BT: Tensor,
         return_spread: bool = False,
+        target_projector: nn.Module | None = None,
     ) -> Tensor | tuple[Tensor, Tensor]:
         """L_glb (Eq. 14) averaged over valid horizon steps (and, with `return_spread`,
         the `target_spread` of this batch's targets, from the same projection).
@@ -119,11 +122,12 @@ class SequentialLatentTransformer(nn.Module):
         actions_BTA: a_t..a_{t+T_f-1}; target_latents_BTD: h_{t+1}..h_{t+T_f} of view 2
         (gradient stopped here); valid_BT: whether s_{t+1+i} is inside the episode.
         Steps past the episode end are masked out; an all-masked batch gives 0.
+        `target_projector` projects the targets instead of Theta (a momentum copy of it).
         """
         predicted_BTD = self.transition_model(latents_BTD, actions_BTA)  # h_hat'_{t+1..t+T_f}
         z_hat_BTD = self.predictor(self.projector(predicted_BTD))  # z_hat = P(Theta(h_hat'))
         with torch.no_grad():
-            z_BTD = self.projector(target_latents_BTD.detach())  # z = sg(Theta(h'))
+            z_BTD = (target_projector or self.projector)(target_latents_BTD.detach())  # z = sg(Theta(h'))
         neg_cos_BT = -F.cosine_similarity(z_hat_BTD, z_BTD, dim=-1)
         valid = valid_BT.to(neg_cos_BT.dtype)
         loss = (neg_cos_BT * valid).sum() / valid.sum().clamp_min(1.0)

@@ -13,6 +13,9 @@ from typing import Any, TypeVar
 
 C = TypeVar("C", bound="DictConfig")
 
+SLT_TARGETS = ("online", "momentum")
+"""Sources of the SLT's targets (`AgentConfig.slt_target`)."""
+
 
 class DictConfig:
     """JSON round trip shared by the agents' settings dataclasses (saved in config.json
@@ -77,6 +80,11 @@ class AgentConfig(DictConfig):
     slt_projector_batchnorm: bool = False
     """BatchNorm after both layers of Theta (SimSiam's projector; not in the paper): removes
     the direction all targets share, so the cosine loss is not near -1 by default."""
+    slt_target: str = "online"
+    """Where the SLT targets z come from: `online` (the paper and the authors' code: the
+    online encoder and projector on view 2, gradient stopped) or `momentum` (SPR / BYOL:
+    the Polyak-averaged target encoder and an averaged copy of the projector), a standard
+    guard against targets that collapse onto one direction."""
     slt_lr_scale: float = 1.0
     """The SLT optimiser's learning rate as a multiple of `lr` (1: the paper's one rate for
     all). Its Adam steps move the shared encoder as far as the critic's do, whatever the
@@ -112,6 +120,8 @@ class AgentConfig(DictConfig):
             raise ValueError(f"slt_horizon must be >= 0, got {self.slt_horizon}")
         if self.slt_projector_batchnorm and self.batch_size * max(self.slt_horizon, 1) < 2:
             raise ValueError("slt_projector_batchnorm needs batch_size x slt_horizon >= 2 rows for batch statistics")
+        if self.slt_target not in SLT_TARGETS:
+            raise ValueError(f"unknown slt_target {self.slt_target!r}; valid: {', '.join(SLT_TARGETS)}")
         if not self.slt_lr_scale > 0:
             raise ValueError(f"slt_lr_scale must be > 0, got {self.slt_lr_scale}")
         if self.image_pad < 0:
