@@ -43,17 +43,23 @@ def run_settings(run: Path) -> dict[str, object]:
     return flat_settings(json.loads(cfg_path.read_text()))
 
 
+def differing_settings(settings: list[dict[str, object]]) -> list[str]:
+    """Settings (sorted) whose value differs between runs, agent, scenario and seed aside;
+    empty dicts (no config) are skipped, and a setting an older config lacks is not counted."""
+    with_config = [s for s in settings if s]
+    keys = sorted({k for s in with_config for k in s})
+    return [k for k in keys if k not in ("agent", "scenario", "seed")
+            and all(k in s for s in with_config)
+            and len({repr(s[k]) for s in with_config}) > 1]
+
+
 def run_labels(runs: list[Path]) -> list[str]:
     """One legend label per run: agent, scenario and seed, plus every setting whose value
     differs between the plotted runs (so two mst runs differing in `init_alpha` are told
     apart; a setting missing from an older run's config is not counted). A run without
     config.json is labelled by its folder name."""
     settings = [run_settings(r) for r in runs]
-    keys = sorted({k for s in settings for k in s})
-    with_config = [s for s in settings if s]
-    differing = [k for k in keys if k not in ("agent", "scenario", "seed")
-                 and all(k in s for s in with_config)  # a setting an older config lacks is not a difference
-                 and len({repr(s[k]) for s in with_config}) > 1]
+    differing = differing_settings(settings)
     labels = []
     for run, s in zip(runs, settings):
         if not s:

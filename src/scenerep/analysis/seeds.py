@@ -11,11 +11,11 @@ aside); a group then holds one evaluation per seed.
 from __future__ import annotations
 
 import json
-import math
+import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
-from scenerep.analysis.curves import flat_settings, run_settings
+from scenerep.analysis.curves import differing_settings, flat_settings, run_settings
 
 RATES = ("success_rate", "collision_rate", "stagnation_rate")
 
@@ -67,10 +67,8 @@ def read_seed_result(path: Path) -> SeedResult:
 
 
 def _mean_std(values: list[float]) -> tuple[float, float | None]:
-    mean = sum(values) / len(values)
-    if len(values) < 2:
-        return mean, None
-    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    """Mean and sample std (None for a single value)."""
+    return statistics.mean(values), statistics.stdev(values) if len(values) > 1 else None
 
 
 def _pct(mean: float, std: float | None) -> str:
@@ -84,10 +82,7 @@ def group_over_seeds(results: list[SeedResult]) -> list[tuple[dict[str, object],
     differs between the evaluations given (a setting an older config lacks is not counted).
     Two evaluations of one seed in one group are an error: they would count twice.
     """
-    configured = [r for r in results if r.settings]  # rule-based agents have no run settings
-    common = set.intersection(*(set(r.settings) for r in configured)) if configured else set()
-    differing = sorted(k for k in common if k not in ("seed", "agent", "scenario")
-                       and len({repr(r.settings[k]) for r in configured}) > 1)
+    differing = differing_settings([r.settings for r in results])  # rule-based agents have none
     groups: dict[tuple, list[SeedResult]] = {}
     keys: dict[tuple, dict[str, object]] = {}
     for r in results:
