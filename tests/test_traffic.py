@@ -150,3 +150,96 @@ def test_vehicle_ids_do_not_come_from_memory_addresses(monkeypatch):
     assert len(set(after)) == len(after) and after[-1] not in before
     kept = [v for v in before if v in after]
     assert kept and after[: len(kept)] == kept  # the cars still there keep their ids
+
+
+# --------------------------------------------------------------------------- arrivals
+def _spawn_log(arrivals: str, steps: int, flow_scale: float = 0.3):
+    """(whether the upstream signal was green, cars that entered) at each backend step."""
+    env = ScenarioEnv("left_turn", backend_kwargs={"flow_scale": flow_scale, "arrivals": arrivals})
+    env.reset(seed=3)
+    backend = env.backend
+    seen = {id(v) for v in backend.road.vehicles}
+    log = []
+    for _ in range(steps):
+        green = backend.signal_green()
+        backend.step()
+        new = [v for v in backend.road.vehicles if id(v) not in seen]
+        seen |= {id(v) for v in new}
+        log.append((green, len(new)))
+    env.close()
+    return log
+
+
+def test_platoons_enter_only_while_the_upstream_signal_is_green_and_keep_the_mean_flow():
+    platoons = _spawn_log("platoons:20:0.5", 3000)
+    assert sum(n for green, n in platoons if not green) == 0  # nothing enters on red
+    assert sum(n for green, n in platoons if green) > 30
+    # Red and green alternate: 10 s of each.
+    phases = [green for green, _ in platoons]
+    switches = sum(a != b for a, b in zip(phases[:-1], phases[1:]))
+    assert 25 <= switches <= 31  # 300 s of a 20 s cycle: two switches per cycle
+    poisson = _spawn_log("poisson", 3000)
+    n_platoons, n_poisson = sum(n for _, n in platoons), sum(n for _, n in poisson)
+    assert all(green for green, _ in poisson)
+    assert 0.7 < n_platoons / n_poisson < 1.4  # the same mean rate, in bursts
+
+
+def test_poisson_arrivals_are_the_default_traffic():
+    def positions(kwargs):
+        env = ScenarioEnv("left_turn", backend_kwargs=kwargs)
+        env.reset(seed=5)
+        for _ in range(50):
+            env.backend.step()
+        out = [tuple(v.position) for v in env.backend.road.vehicles]
+        env.close()
+        return out
+
+    assert positions({}) == positions({"arrivals": "poisson"})
+    assert positions({}) != positions({"arrivals": "platoons"})
+
+
+@pytest.mark.parametrize("arrivals,message", [
+    ("lights", "unknown arrivals 'lights'; valid: poisson, platoons"),
+    ("poisson:3", "unknown arrivals 'poisson:3'"),
+    ("platoons:30", "write platoons:CYCLE_S:GREEN_FRACTION"),
+    ("platoons:30:1.5", "green fraction in \\(0, 1\\]"),
+])
+def test_bad_arrivals_are_named_with_the_valid_forms(arrivals, message):
+    with pytest.raises(ValueError, match=message):
+        ScenarioEnv("left_turn", backend_kwargs={"arrivals": arrivals})
+
+
+# --------------------------------------------------------------------------- safeguards
+def test_a_car_stopped_overlapping_another_is_taken_out_and_a_lone_stopped_car_is_not(roundabout):
+    ring = ("x_west", "e_west", 0)
+    parked = []
+    for s in (2.0, 3.5, 30.0):  # the first two overlap; the third stands alone
+        car = _car(roundabout, ring if s < 20 else ("i_west", "f_west", 0), s, 0.0, ["e_west", "x_south"])
+        car.cruise_speed = car.target_speed = 0.0  # they stay where they are
+        parked.append(car)
+    for _ in range(40):  # 4 s: not yet stuck long enough
+        roundabout.step()
+    assert all(car in roundabout.road.vehicles for car in parked)
+    for _ in range(15):
+        roundabout.step()
+    left = [car for car in parked if car in roundabout.road.vehicles]
+    assert len(left) == 2 and parked[2] in left  # one of the overlapping pair is gone
+    assert roundabout.ego in roundabout.road.vehicles
+
+
+def test_a_car_moving_over_behind_the_ego_sees_the_ego_centred_in_its_target_lane():
+    """An uncooperative driver ignores an ego cutting in until the ego is centred in its
+    lane; the lane it is moving into counts too, else it drives into the ego ahead there."""
+    env = ScenarioEnv("left_turn", backend_kwargs={"flow_scale": 0.0})
+    env.reset(seed=1)
+    backend = env.backend
+    net = backend.layout.network
+    car = _car(backend, ("w_in", "jw", 0), 5.0, 8.0, ["jw", "je"])
+    ego = backend.ego
+    ego.position = net.get_lane(("w_in", "jw", 1)).position(20.0, 0.0)  # centred in the next lane
+    assert not car._ego_centred_ahead(ego)  # not in this car's lane, and it is not moving over
+    car.target_lane_index = ("w_in", "jw", 1)  # now it moves over behind the ego
+    assert car._ego_centred_ahead(ego)
+    ego.position = net.get_lane(("w_in", "jw", 1)).position(20.0, 1.6)  # half out of that lane
+    assert not car._ego_centred_ahead(ego)
+    env.close()

@@ -69,8 +69,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         scenario = args.scenario or "left_turn"
         backend = args.backend or "highway"
         env_kwargs["backend_kwargs"] = backend_kwargs_from_args(args)
-        if args.n_neighbours is not None:
-            env_kwargs["state"] = {"n_neighbours": args.n_neighbours}
+        from scenerep.agents.registry import RULE_BASED_NEIGHBOURS
+
+        n_neighbours = args.n_neighbours if args.n_neighbours is not None else RULE_BASED_NEIGHBOURS.get(agent_name)
+        if n_neighbours is not None:
+            env_kwargs["state"] = {"n_neighbours": n_neighbours}
 
         def make_policy(env):
             return make_rule_based(agent_name, env)
@@ -213,7 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: 1, or the run's)")
     add_traffic_arguments(e)
     e.add_argument("--n-neighbours", type=int, default=None,
-                   help="rule-based agents: observe this many nearest neighbours (default 5, Table II)")
+                   help="rule-based agents: observe this many nearest neighbours (default: rdm 5, "
+                        "Table II; careful 12)")
     e.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     e.add_argument("--out", help="folder for eval.json, episodes.csv, trajectories/, videos/")
     e.set_defaults(func=cmd_evaluate)

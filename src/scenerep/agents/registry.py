@@ -10,6 +10,10 @@ from scenerep.agents.rule_based import CAREFUL, RDM, GapAcceptanceDriver, RuleBa
 from scenerep.agents.sac import PRESET_DEFAULTS, PRESETS
 
 RULE_BASED = {"rdm": RDM, "careful": CAREFUL}
+#: Neighbours each rule-based driver observes when evaluated (None: the state's default, 5,
+#: Table II). The careful driver sees 12: with the 5 nearest it misses cars approaching
+#: behind the ones queued beside it, and collides with them (README, calibration).
+RULE_BASED_NEIGHBOURS: dict[str, int | None] = {"rdm": None, "careful": 12}
 #: Learned agents (trained with `scenerep train`, evaluated from a run folder): the SAC
 #: family (Scene-Rep, its ablations, SAC-LSTM, DrQ), PPO and the Decision Transformer.
 LEARNED = (*PRESETS, "ppo", "dt")

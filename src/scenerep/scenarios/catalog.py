@@ -53,6 +53,22 @@ TEST = SplitSpec(
 
 
 @dataclass(frozen=True)
+class Platoons:
+    """Traffic released in platoons by upstream signals (urban arrivals are not Poisson).
+
+    Every flow of the scenario enters during the green part of one shared cycle (the
+    upstream signals are coordinated, so the platoons of all approaches arrive together)
+    at `1 / green_fraction` times its mean rate, and not at all during red; the mean flow
+    stays `flow_rate`. Each episode draws the phase at random. What it changes: gaps come
+    grouped, long ones between platoons and few inside them, as behind real signals. Used
+    when the backend's arrivals are `platoons`.
+    """
+
+    cycle_s: float = 30.0
+    green_fraction: float = 0.6
+
+
+@dataclass(frozen=True)
 class ScenarioSpec:
     """One urban scenario."""
 
@@ -75,6 +91,8 @@ class ScenarioSpec:
     "Rule-based drivers (calibration)").
     """
     splits: dict[str, SplitSpec] = field(default_factory=lambda: {"train": TRAIN, "test": TEST})
+    platoons: Platoons = Platoons()
+    """The signal cycle of `platoons` arrivals."""
 
     def episode_seed(self, split: str, index: int) -> int:
         """Seed of episode `index` of `split`: train seeds are even, test seeds odd, so

@@ -50,6 +50,7 @@ import weakref
 from collections.abc import Sequence
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -85,11 +86,14 @@ class _RouteIndex:
     flat_s_Q: np.ndarray  # s_Q shifted per lane into one increasing coordinate
     first_L: np.ndarray  # index in Q of each lane's first node
     count_L: np.ndarray  # nodes per lane
+    first_list: list[int]  # first_L and count_L as Python ints, for the per-start walk
+    count_list: list[int]
     flat_start_L: list[float]  # flat coordinate of each lane's s = 0
     length_L: list[float]
     successors_L: tuple[tuple[int, ...], ...]
     predecessors_L: tuple[frozenset[int], ...]
     grids: dict[float, dict[tuple[int, int], np.ndarray]]  # radius -> cell -> nodes near it
+    allowed_cache: dict[frozenset, tuple[set[int], np.ndarray]]  # see `allowed`
 
     @classmethod
     def build(cls, graph: LaneGraph) -> _RouteIndex:
@@ -140,12 +144,31 @@ class _RouteIndex:
             flat_s_Q=np.concatenate(flat_s),
             first_L=np.asarray(first),
             count_L=np.asarray(count),
+            first_list=[int(i) for i in first],
+            count_list=[int(n) for n in count],
             flat_start_L=flat_start,
             length_L=length,
             successors_L=tuple(successors),
             predecessors_L=tuple(frozenset(p) for p in predecessors),
             grids={},
+            allowed_cache={},
         )
+
+    def allowed(self, lanes: AbstractSet[str]) -> tuple[set[int], np.ndarray]:
+        """Lane indices of the lane ids `lanes`, as a set and as a [L] bool row; cached for
+        frozensets (the ego's viable lanes are one frozenset for a whole episode)."""
+        key = lanes if isinstance(lanes, frozenset) else None
+        hit = self.allowed_cache.get(key) if key is not None else None
+        if hit is None:
+            ids = {self.index_of[i] for i in lanes if i in self.index_of}
+            row_L = np.zeros(len(self.lane_ids), dtype=bool)
+            row_L[list(ids)] = True
+            hit = (ids, row_L)
+            if key is not None:
+                if len(self.allowed_cache) > 64:
+                    self.allowed_cache.clear()
+                self.allowed_cache[key] = hit
+        return hit
 
     def grid(self, radius: float) -> dict[tuple[int, int], np.ndarray]:
         """Cells of side `radius`, each listing the nodes of its 3 x 3 neighbourhood: every
@@ -187,9 +210,9 @@ def route_index(graph: LaneGraph) -> _RouteIndex:
     return index
 
 
-@dataclass(frozen=True)
-class _Start:
-    """A start lane of one vehicle with the route origin on it (Alg. 2 lines 2-3)."""
+class _Start(NamedTuple):
+    """A start lane of one vehicle with the route origin on it (Alg. 2 lines 2-3).
+    (A named tuple: a dozen are made per step, and a frozen dataclass costs more.)"""
 
     vehicle: int
     lane: int
@@ -241,25 +264,23 @@ def _origin(
     two for a vehicle aligned with the lane). None: the lane lies wholly behind the vehicle.
     """
     xs, ys, ss = index.x_list, index.y_list, index.s_list
-    lo = int(index.first_L[lane])
-    hi = lo + int(index.count_L[lane]) - 1
-
-    def offset(i: int) -> float:
-        return (xs[i] - x) * cos_h + (ys[i] - y) * sin_h
-
-    if offset(q) > 0.0:
+    lo = index.first_list[lane]
+    hi = lo + index.count_list[lane] - 1
+    # Offsets written out inline (no helper call): this runs for every start, every step.
+    if (xs[q] - x) * cos_h + (ys[q] - y) * sin_h > 0.0:
         j = q
-        while j > lo and offset(j - 1) > 0.0:
+        while j > lo and (xs[j - 1] - x) * cos_h + (ys[j - 1] - y) * sin_h > 0.0:
             j -= 1
         if j == lo:
             return _Start(vehicle, lane, ss[lo], math.hypot(xs[lo] - x, ys[lo] - y), True)
     else:
         j = q + 1
-        while j <= hi and offset(j) <= 0.0:
+        while j <= hi and (xs[j] - x) * cos_h + (ys[j] - y) * sin_h <= 0.0:
             j += 1
         if j > hi:
             return None
-    off_a, off_b = offset(j - 1), offset(j)  # off_a <= 0 < off_b
+    off_a = (xs[j - 1] - x) * cos_h + (ys[j - 1] - y) * sin_h  # <= 0
+    off_b = (xs[j] - x) * cos_h + (ys[j] - y) * sin_h  # > 0
     t = -off_a / (off_b - off_a)
     px, py = xs[j - 1] + t * (xs[j] - xs[j - 1]), ys[j - 1] + t * (ys[j] - ys[j - 1])
     s = ss[j - 1] + t * (ss[j] - ss[j - 1])
@@ -325,32 +346,22 @@ def _order_and_dedupe(
     """(vehicle, slot, route) of the routes returned: sorted, same paths removed."""
     valid_R = mask_RT.sum(axis=1)
     order = np.lexsort((np.arange(len(v_R)), -valid_R, np.round(distance_R / ORDER_TIE_TOL), v_R))
-    # Compare routes of the same vehicle only, pairwise.
-    vehicles = v_R.tolist()
-    a_P, b_P = [], []
-    for a, va in enumerate(vehicles):
-        for b in range(a + 1, len(vehicles)):
-            if vehicles[b] != va:
-                break  # routes come grouped by vehicle
-            a_P.append(a)
-            b_P.append(b)
-    same_RR = np.zeros((len(vehicles), len(vehicles)), dtype=bool)
-    if a_P:
-        dx_PT, dy_PT = x_RT[a_P] - x_RT[b_P], y_RT[a_P] - y_RT[b_P]
-        apart_PT = dx_PT * dx_PT + dy_PT * dy_PT >= DUPLICATE_TOL * DUPLICATE_TOL
-        apart_PT &= mask_RT[a_P] & mask_RT[b_P]
-        same_P = ~apart_PT.any(axis=1)
-        same_RR[a_P, b_P] = same_P
-        same_RR[b_P, a_P] = same_P
+    # Compare routes of the same vehicle only, pairwise (all pairs at once: R is small).
+    same_v_RR = v_R[:, None] == v_R[None, :]
+    dx_RRT = x_RT[:, None] - x_RT[None]
+    dy_RRT = y_RT[:, None] - y_RT[None]
+    apart_RRT = (dx_RRT * dx_RRT + dy_RRT * dy_RRT >= DUPLICATE_TOL * DUPLICATE_TOL) & mask_RT[:, None] & mask_RT[None]
+    same_RR = same_v_RR & ~apart_RRT.any(axis=2)
+    valid, same, vehicles = valid_R.tolist(), same_RR.tolist(), v_R.tolist()
     kept: dict[int, list[int]] = {}
     for r in order.tolist():
-        if valid_R[r] == 0:
+        if valid[r] == 0:
             continue
-        mine = kept.setdefault(int(v_R[r]), [])
-        twin = next((i for i, k in enumerate(mine) if same_RR[r, k]), None)
+        mine = kept.setdefault(vehicles[r], [])
+        twin = next((i for i, k in enumerate(mine) if same[r][k]), None)
         if twin is None:
             mine.append(r)
-        elif valid_R[r] > valid_R[mine[twin]]:
+        elif valid[r] > valid[mine[twin]]:
             mine[twin] = r
     return [(v, slot, r) for v, mine in kept.items() for slot, r in enumerate(mine[:keep])]
 
@@ -385,9 +396,7 @@ def candidate_routes_batch(
         allowed_VL = np.ones((n_v, len(index.lane_ids)), dtype=bool)
         for v, lanes in enumerate(allowed_lanes_V):
             if lanes is not None:
-                allowed_V[v] = {index.index_of[i] for i in lanes if i in index.index_of}
-                allowed_VL[v] = False
-                allowed_VL[v, list(allowed_V[v])] = True
+                allowed_V[v], allowed_VL[v] = index.allowed(lanes)
 
     v_S, lane_S, q_S = _start_nodes(index, x_V, y_V, cos_V, sin_V, cfg.route_search_radius, allowed_VL)
     if len(q_S) == 0:

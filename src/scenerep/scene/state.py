@@ -44,18 +44,23 @@ def _rotation(heading: float) -> tuple[float, float]:
     return float(np.cos(heading)), float(np.sin(heading))
 
 
+def _to_ego_matrix(heading: float) -> np.ndarray:
+    """[2, 2] matrix R with (world offset) @ R = ego-frame coordinates (rows: x, y)."""
+    c, s = _rotation(heading)
+    return np.array([[c, -s], [s, c]])
+
+
 def to_ego_frame(
     points_N2: np.ndarray, headings_N: np.ndarray | None, ego_pose: Pose
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """World points [..., 2] and headings [...] into the frame of `ego_pose` = (x, y, heading).
 
     x points along the ego heading, y to its left; headings become relative and wrapped.
+    (One matrix product: the scene state is built at every step, on small arrays.)
     """
     x0, y0, h0 = ego_pose
-    c, s = _rotation(h0)
-    points = np.asarray(points_N2, dtype=np.float64)
-    dx, dy = points[..., 0] - x0, points[..., 1] - y0
-    local_N2 = np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+    offset = np.asarray(points_N2, dtype=np.float64) - np.array([x0, y0])
+    local_N2 = offset @ _to_ego_matrix(h0)
     local_h = None if headings_N is None else wrap_to_pi(np.asarray(headings_N, dtype=np.float64) - h0)
     return local_N2, local_h
 
@@ -65,10 +70,7 @@ def from_ego_frame(
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Inverse of `to_ego_frame`: ego-frame points and headings back to the world frame."""
     x0, y0, h0 = ego_pose
-    c, s = _rotation(h0)
-    points = np.asarray(points_N2, dtype=np.float64)
-    u, v = points[..., 0], points[..., 1]
-    world_N2 = np.stack([x0 + c * u - s * v, y0 + s * u + c * v], axis=-1)
+    world_N2 = np.asarray(points_N2, dtype=np.float64) @ _to_ego_matrix(h0).T + np.array([x0, y0])
     world_h = None if headings_N is None else wrap_to_pi(np.asarray(headings_N, dtype=np.float64) + h0)
     return world_N2, world_h
 
@@ -141,28 +143,37 @@ class SceneStateBuilder:
         rows = self.observed_indices()
         n1, t_h = cfg.n_neighbours + 1, cfg.history_steps
 
-        hist_VT5 = np.zeros((n1, t_h, 5))
-        hmask_VT = np.zeros((n1, t_h), dtype=bool)
+        # History: one array from the rings (zero rows pad the front and absent neighbours).
+        ids = cur.ids.tolist()
+        pad = [0.0] * 5
+        flat: list[list[float]] = []
+        len_V = np.zeros(n1, dtype=np.int64)
         for r, i in enumerate(rows.tolist()):
-            ring = self._history[int(cur.ids[i])]
-            hist_VT5[r, t_h - len(ring) :] = ring
-            hmask_VT[r, t_h - len(ring) :] = True
-        hist_VT5[..., :2], hist_VT5[..., 4] = to_ego_frame(hist_VT5[..., :2], hist_VT5[..., 4], pose)
-        c, s = _rotation(pose[2])
-        vx, vy = hist_VT5[..., 2].copy(), hist_VT5[..., 3]
-        hist_VT5[..., 2], hist_VT5[..., 3] = c * vx + s * vy, -s * vx + c * vy
+            ring = self._history[ids[i]]
+            len_V[r] = len(ring)
+            flat.extend([pad] * (t_h - len(ring)))
+            flat.extend(ring)
+        flat.extend([pad] * (t_h * (n1 - len(rows))))
+        hist_VT5 = np.array(flat, dtype=np.float64).reshape(n1, t_h, 5)
+        hmask_VT = np.arange(t_h)[None, :] >= (t_h - len_V)[:, None]
+        # Ego frame: positions (offset, then rotated) and velocities (rotated) as pairs in
+        # one matrix product; headings relative and wrapped.
+        x0, y0, h0 = pose
+        rot = _to_ego_matrix(h0)
+        hist_VT5[..., :2] -= (x0, y0)
+        hist_VT5[..., :4] = (hist_VT5[..., :4].reshape(n1, t_h, 2, 2) @ rot).reshape(n1, t_h, 4)
+        hist_VT5[..., 4] = wrap_to_pi(hist_VT5[..., 4] - h0)
         hist_VT5[~hmask_VT] = 0.0
 
-        routes_VKT3 = np.zeros((n1, cfg.num_routes, cfg.route_points, 3))
-        rmask_VKT = np.zeros((n1, cfg.num_routes, cfg.route_points), dtype=bool)
         allowed = [ego_allowed_lanes] + [None] * (len(rows) - 1)
         world_VKT3, wmask_VKT = candidate_routes_batch(
             graph, cur.position_N2[rows], cur.heading_N[rows], cfg, allowed
         )
-        routes_VKT3[: len(rows)] = world_VKT3
+        routes_VKT3 = np.zeros((n1, cfg.num_routes, cfg.route_points, 3))
+        rmask_VKT = np.zeros((n1, cfg.num_routes, cfg.route_points), dtype=bool)
+        routes_VKT3[: len(rows), ..., :2] = (world_VKT3[..., :2] - (x0, y0)) @ rot
+        routes_VKT3[: len(rows), ..., 2] = wrap_to_pi(world_VKT3[..., 2] - h0)
         rmask_VKT[: len(rows)] = wmask_VKT
-        local_VKT2, local_VKT = to_ego_frame(routes_VKT3[..., :2], routes_VKT3[..., 2], pose)
-        routes_VKT3[..., :2], routes_VKT3[..., 2] = local_VKT2, local_VKT
         routes_VKT3[~rmask_VKT] = 0.0
 
         return {

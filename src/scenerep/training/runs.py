@@ -77,8 +77,11 @@ def add_junctions_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def add_traffic_arguments(parser: argparse.ArgumentParser) -> None:
-    """`--junctions` and `--drivers`: the traffic settings beyond `--flow-scale`."""
+    """`--junctions`, `--arrivals` and `--drivers`: the traffic settings beyond `--flow-scale`."""
     add_junctions_argument(parser)
+    parser.add_argument("--arrivals", default=None, metavar="poisson|platoons[:CYCLE:GREEN]",
+                        help="highway traffic's arrivals: poisson (default) or platoons from coordinated "
+                             "upstream signals (the scenario's cycle, or CYCLE s with GREEN fraction green)")
     parser.add_argument("--drivers", action="append", metavar="FIELD=LOW,HIGH", default=None,
                         help="replace a range of the split's driver distribution (repeatable), e.g. "
                              "ignore_foe_prob=0.8,1.0 or sigma=0.2: for calibration sweeps")
@@ -106,6 +109,11 @@ def backend_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
         kw["flow_scale"] = args.flow_scale
     if getattr(args, "junctions", None) is not None:
         kw["junctions"] = args.junctions
+    if getattr(args, "arrivals", None) is not None:
+        from scenerep.backends.highway import arrival_model
+
+        arrival_model(args.arrivals)  # a clear error before any simulator starts
+        kw["arrivals"] = args.arrivals
     if getattr(args, "drivers", None):
         kw["drivers"] = parse_drivers(args.drivers)
     return kw

@@ -14,7 +14,7 @@ import numpy as np
 from highway_env.vehicle.controller import ControlledVehicle
 
 from scenerep.backends.base import Mission, SimError, VehicleStates
-from scenerep.backends.highway import junction_model, roads
+from scenerep.backends.highway import arrival_model, junction_model, roads
 from scenerep.backends.highway.traffic import DriverParams, JunctionRoad, TrafficVehicle, _update_lane
 from scenerep.scenarios.catalog import SIM_DT, ScenarioSpec
 from scenerep.scene.lane_graph import Lane, LaneGraph, wrap_to_pi
@@ -134,8 +134,16 @@ class HighwayBackend:
     name = "highway"
     dt = SIM_DT
 
-    def __init__(self, scenario: ScenarioSpec, split: str, flow_scale: float = 1.0, junctions: str = "route"):
+    def __init__(self, scenario: ScenarioSpec, split: str, flow_scale: float = 1.0, junctions: str = "route",
+                 arrivals: str = "poisson"):
         self.junctions = junction_model(junctions)  # checked here, before the first reset
+        model, signal = arrival_model(arrivals)
+        self.arrivals = arrivals
+        if model == "platoons":
+            self.signal: tuple[float, float] | None = signal or (scenario.platoons.cycle_s,
+                                                                 scenario.platoons.green_fraction)
+        else:
+            self.signal = None
         self.scenario = scenario
         self.split = split
         self.drivers = scenario.splits[split].drivers
@@ -171,7 +179,12 @@ class HighwayBackend:
         self.road = JunctionRoad(self.layout.network, np.random.RandomState(seed % (2**32)), rng,
                                  self.layout.junction_roads, self.junctions)
         self.driver_types = DriverParams.sample_types(self.drivers, rng)
-        self._arrival = [rng.exponential(3600.0 / f.rate) if f.rate > 0 else np.inf for f in self.layout.flows]
+        # Arrivals are drawn on a clock that runs only while the upstream signal is green
+        # (always, for Poisson arrivals), at the flow's rate scaled up to its green share.
+        green = self.signal[1] if self.signal else 1.0
+        self._arrival = [rng.exponential(3600.0 * green / f.rate) if f.rate > 0 else np.inf for f in self.layout.flows]
+        self._green_time = 0.0
+        self._phase = rng.uniform(0.0, self.signal[0]) if self.signal else 0.0
         self._next_id = 1
         self.time = 0.0
         # Traffic builds up before the ego enters.
@@ -225,9 +238,19 @@ class HighwayBackend:
         v.cruise_speed = speed
         self.road.vehicles.append(v)
 
+    def signal_green(self) -> bool:
+        """Whether the upstream signals release traffic now (always, for Poisson arrivals)."""
+        if self.signal is None:
+            return True
+        cycle, green = self.signal
+        return (self.time + self._phase) % cycle < green * cycle
+
     def _spawn(self) -> None:
+        if not self.signal_green():
+            return
+        green = self.signal[1] if self.signal else 1.0
         for k, flow in enumerate(self.layout.flows):
-            if self.time < self._arrival[k]:
+            if self._green_time < self._arrival[k]:
                 continue
             lane = self.layout.network.get_lane(flow.lane)
             pos = lane.position(0.0, 0.0)
@@ -241,7 +264,7 @@ class HighwayBackend:
                 if abs(lat_v) < roads.W / 2 and 0.0 <= s_v < gap:
                     gap = s_v
             v_safe = float(np.sqrt(2.0 * 4.0 * max(gap - 8.0, 0.0)))
-            self._arrival[k] = self.time + self.rng.exponential(3600.0 / flow.rate)
+            self._arrival[k] = self._green_time + self.rng.exponential(3600.0 * green / flow.rate)
             t = self.driver_types[int(self.rng.integers(len(self.driver_types)))]
             params = DriverParams.sample(t, self.drivers, self.rng)
             speed = min(params.speed_factor * lane.speed_limit, v_safe)
@@ -250,6 +273,7 @@ class HighwayBackend:
             v.route = [flow.lane] + [(flow.route[i], flow.route[i + 1], None) for i in range(1, len(flow.route) - 1)]
             v.configure(params, np.random.default_rng(self.rng.integers(2**63)))
             self.road.vehicles.append(v)
+        self._green_time += self.dt  # after the arrivals: with Poisson arrivals it equals self.time
 
     def _despawn(self) -> None:
         keep = []
@@ -262,7 +286,27 @@ class HighwayBackend:
             at_end = not net.graph.get(lane_idx[1]) and v.lane.local_coordinates(v.position)[0] > v.lane.length - 1.0
             if not at_end:
                 keep.append(v)
-        self.road.vehicles = keep
+        self.road.vehicles = self._clear_gridlock(keep)
+
+    GRIDLOCK_S = 5.0  # s stopped while overlapping another traffic car
+    OVERLAP_M = 3.0  # m between centres: the two cars overlap
+
+    def _clear_gridlock(self, vehicles: list) -> list:
+        """Traffic cars do not crash into each other here (see `traffic`), so two can end up
+        overlapping and blocking each other for good; a car stopped for `GRIDLOCK_S` while
+        overlapping another traffic car is taken out, as SUMO removes (teleports) colliding
+        vehicles. The ego is never removed."""
+        stuck = [v for v in vehicles if v is not self.ego and getattr(v, "wait_time", 0.0) >= self.GRIDLOCK_S]
+        if not stuck:
+            return vehicles
+        others = [v for v in vehicles if v is not self.ego]
+        pos_N2 = np.array([v.position for v in others])
+        gone = set()
+        for v in stuck:
+            d_N = np.hypot(*(pos_N2 - v.position).T)
+            if any(d < self.OVERLAP_M and o is not v and o not in gone for d, o in zip(d_N.tolist(), others)):
+                gone.add(v)
+        return [v for v in vehicles if v not in gone]
 
     def _spawn_and_step(self) -> None:
         self._spawn()
@@ -294,16 +338,21 @@ class HighwayBackend:
                 self._next_id += 1
                 setattr(v, VEHICLE_ID_ATTR, vid)
             ids.append(vid)
-        pos = np.array([v.position for v in vs]) * FLIP
-        vel = np.array([v.velocity for v in vs]) * FLIP
-        heading = wrap_to_pi(-np.array([v.heading for v in vs]))
+        # One pass over the vehicles, then whole-array maths: highway-env's per-vehicle
+        # `velocity` property (speed * (cos, sin) of the heading) costs more than the rest.
+        rows_N6 = np.array([(*v.position.tolist(), v.speed, v.heading, v.LENGTH, v.WIDTH) for v in vs],
+                           dtype=np.float64).reshape(-1, 6)
+        speed_N, heading_N = rows_N6[:, 2], rows_N6[:, 3]
+        pos = rows_N6[:, :2] * FLIP
+        vel = np.stack([speed_N * np.cos(heading_N), speed_N * np.sin(heading_N)], axis=1) * FLIP
+        heading = wrap_to_pi(-heading_N)
         return VehicleStates(
             ids=np.array(ids, dtype=np.int64),
             position_N2=pos,
             velocity_N2=vel,
             heading_N=heading,
-            length_N=np.array([v.LENGTH for v in vs]),
-            width_N=np.array([v.WIDTH for v in vs]),
+            length_N=rows_N6[:, 4].copy(),
+            width_N=rows_N6[:, 5].copy(),
         )
 
     def ego_lane(self) -> tuple[str, float] | None:

@@ -158,9 +158,16 @@ class TrafficVehicle(IDMVehicle):
         # An uncooperative driver does not make room for the ego cutting into its lane: it
         # ignores it as a leader until the ego is (nearly) centred in the lane.
         if ego_vehicle is self and front_vehicle is not None and front_vehicle is getattr(self.road, "ego", None):
-            if self._ignores_cut_in() and abs(self.lane.local_coordinates(front_vehicle.position)[1]) > 0.8:
+            if self._ignores_cut_in() and not self._ego_centred_ahead(front_vehicle):
                 front_vehicle = None
         return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+
+    def _ego_centred_ahead(self, ego) -> bool:
+        """Whether the ego is (nearly) centred in this car's lane or in the lane it is
+        changing into: a car moving over behind the ego follows it, cooperative or not."""
+        lanes = {self.lane_index, self.target_lane_index} - {None}
+        net = self.road.network
+        return any(abs(net.get_lane(idx).local_coordinates(ego.position)[1]) <= 0.8 for idx in lanes)
 
     def _ignores_cut_in(self) -> bool:
         """Drawn once per driver, with probability 1 - cooperativeness."""
