@@ -45,6 +45,10 @@ def test_same_episodes_for_every_agent(tmp_path):
                      "--out", str(tmp_path / agent)]) == 0
     seeds = [[r["seed"] for r in csv.DictReader(open(tmp_path / a / "episodes.csv"))] for a in ("rdm", "careful")]
     assert seeds[0] == seeds[1]
+    # Each driver observes its own number of neighbours: the RDM Table II's 5, careful 12.
+    n = {a: json.loads((tmp_path / a / "eval.json").read_text())["env"]["state"]["n_neighbours"]
+         for a in ("rdm", "careful")}
+    assert n == {"rdm": 5, "careful": 12}
 
 
 def test_wilson_interval_known_values():
