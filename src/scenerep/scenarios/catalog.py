@@ -91,6 +91,9 @@ class ScenarioSpec:
     "Rule-based drivers (calibration)").
     """
     splits: dict[str, SplitSpec] = field(default_factory=lambda: {"train": TRAIN, "test": TEST})
+    arrivals: str = "poisson"
+    """How this scenario's traffic enters by default (a backend setting; see
+    `scenerep.backends.highway.ARRIVALS`): `poisson` or `platoons`."""
     platoons: Platoons = Platoons()
     """The signal cycle of `platoons` arrivals."""
 

@@ -135,10 +135,10 @@ class HighwayBackend:
     dt = SIM_DT
 
     def __init__(self, scenario: ScenarioSpec, split: str, flow_scale: float = 1.0, junctions: str = "route",
-                 arrivals: str = "poisson"):
+                 arrivals: str | None = None):
         self.junctions = junction_model(junctions)  # checked here, before the first reset
-        model, signal = arrival_model(arrivals)
-        self.arrivals = arrivals
+        self.arrivals = scenario.arrivals if arrivals is None else arrivals  # None: the scenario's own
+        model, signal = arrival_model(self.arrivals)
         if model == "platoons":
             self.signal: tuple[float, float] | None = signal or (scenario.platoons.cycle_s,
                                                                  scenario.platoons.green_fraction)
