@@ -243,3 +243,15 @@ def test_a_car_moving_over_behind_the_ego_sees_the_ego_centred_in_its_target_lan
     ego.position = net.get_lane(("w_in", "jw", 1)).position(20.0, 1.6)  # half out of that lane
     assert not car._ego_centred_ahead(ego)
     env.close()
+
+
+def test_a_scenario_names_its_own_arrivals_and_the_option_overrides_them():
+    from dataclasses import replace
+
+    from scenerep.backends import make_backend
+    from scenerep.scenarios.catalog import Platoons
+
+    spec = replace(get_scenario("double_merge"), arrivals="platoons", platoons=Platoons(40.0, 0.75))
+    assert make_backend("highway", spec, "train").signal == (40.0, 0.75)
+    assert make_backend("highway", spec, "train", arrivals="poisson").signal is None
+    assert make_backend("highway", spec, "train", arrivals="platoons:20:0.5").signal == (20.0, 0.5)
