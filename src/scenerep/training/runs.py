@@ -80,8 +80,9 @@ def add_traffic_arguments(parser: argparse.ArgumentParser) -> None:
     """`--junctions`, `--arrivals` and `--drivers`: the traffic settings beyond `--flow-scale`."""
     add_junctions_argument(parser)
     parser.add_argument("--arrivals", default=None, metavar="poisson|platoons[:CYCLE:GREEN]",
-                        help="highway traffic's arrivals: poisson (default) or platoons from coordinated "
-                             "upstream signals (the scenario's cycle, or CYCLE s with GREEN fraction green)")
+                        help="highway traffic's arrivals: poisson or platoons from coordinated "
+                             "upstream signals (the scenario's cycle, or CYCLE s with GREEN fraction green); "
+                             "default: the scenario's own (poisson in all five)")
     parser.add_argument("--drivers", action="append", metavar="FIELD=LOW,HIGH", default=None,
                         help="replace a range of the split's driver distribution (repeatable), e.g. "
                              "ignore_foe_prob=0.8,1.0 or sigma=0.2: for calibration sweeps")
