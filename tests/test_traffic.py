@@ -1,6 +1,8 @@
-"""Junction behaviour of the highway backend's traffic: who yields to whom on the roundabout."""
+"""The highway backend's traffic: who yields to whom at junctions, how cars arrive, the safeguards."""
 
 from __future__ import annotations
+
+import itertools
 
 import pytest
 
@@ -176,7 +178,7 @@ def test_platoons_enter_only_while_the_upstream_signal_is_green_and_keep_the_mea
     assert sum(n for green, n in platoons if green) > 30
     # Red and green alternate: 10 s of each.
     phases = [green for green, _ in platoons]
-    switches = sum(a != b for a, b in zip(phases[:-1], phases[1:]))
+    switches = sum(a != b for a, b in itertools.pairwise(phases))
     assert 25 <= switches <= 31  # 300 s of a 20 s cycle: two switches per cycle
     poisson = _spawn_log("poisson", 3000)
     n_platoons, n_poisson = sum(n for _, n in platoons), sum(n for _, n in poisson)
