@@ -44,23 +44,18 @@ def _rotation(heading: float) -> tuple[float, float]:
     return float(np.cos(heading)), float(np.sin(heading))
 
 
-def _to_ego_matrix(heading: float) -> np.ndarray:
-    """[2, 2] matrix R with (world offset) @ R = ego-frame coordinates (rows: x, y)."""
-    c, s = _rotation(heading)
-    return np.array([[c, -s], [s, c]])
-
-
 def to_ego_frame(
     points_N2: np.ndarray, headings_N: np.ndarray | None, ego_pose: Pose
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """World points [..., 2] and headings [...] into the frame of `ego_pose` = (x, y, heading).
 
     x points along the ego heading, y to its left; headings become relative and wrapped.
-    (One matrix product: the scene state is built at every step, on small arrays.)
     """
     x0, y0, h0 = ego_pose
-    offset = np.asarray(points_N2, dtype=np.float64) - np.array([x0, y0])
-    local_N2 = offset @ _to_ego_matrix(h0)
+    c, s = _rotation(h0)
+    points = np.asarray(points_N2, dtype=np.float64)
+    dx, dy = points[..., 0] - x0, points[..., 1] - y0
+    local_N2 = np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
     local_h = None if headings_N is None else wrap_to_pi(np.asarray(headings_N, dtype=np.float64) - h0)
     return local_N2, local_h
 
@@ -70,7 +65,10 @@ def from_ego_frame(
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Inverse of `to_ego_frame`: ego-frame points and headings back to the world frame."""
     x0, y0, h0 = ego_pose
-    world_N2 = np.asarray(points_N2, dtype=np.float64) @ _to_ego_matrix(h0).T + np.array([x0, y0])
+    c, s = _rotation(h0)
+    points = np.asarray(points_N2, dtype=np.float64)
+    u, v = points[..., 0], points[..., 1]
+    world_N2 = np.stack([x0 + c * u - s * v, y0 + s * u + c * v], axis=-1)
     world_h = None if headings_N is None else wrap_to_pi(np.asarray(headings_N, dtype=np.float64) + h0)
     return world_N2, world_h
 
@@ -156,12 +154,15 @@ class SceneStateBuilder:
         flat.extend([pad] * (t_h * (n1 - len(rows))))
         hist_VT5 = np.array(flat, dtype=np.float64).reshape(n1, t_h, 5)
         hmask_VT = np.arange(t_h)[None, :] >= (t_h - len_V)[:, None]
-        # Ego frame: positions (offset, then rotated) and velocities (rotated) as pairs in
-        # one matrix product; headings relative and wrapped.
+        # Ego frame: positions offset and rotated, velocities rotated, headings relative.
+        # (Written element-wise, not as a matrix product, so the numbers are the same to
+        # the last bit as the earlier code's: training runs stay reproducible.)
         x0, y0, h0 = pose
-        rot = _to_ego_matrix(h0)
-        hist_VT5[..., :2] -= (x0, y0)
-        hist_VT5[..., :4] = (hist_VT5[..., :4].reshape(n1, t_h, 2, 2) @ rot).reshape(n1, t_h, 4)
+        c, s = _rotation(h0)
+        dx, dy = hist_VT5[..., 0] - x0, hist_VT5[..., 1] - y0
+        vx, vy = hist_VT5[..., 2].copy(), hist_VT5[..., 3].copy()
+        hist_VT5[..., 0], hist_VT5[..., 1] = c * dx + s * dy, -s * dx + c * dy
+        hist_VT5[..., 2], hist_VT5[..., 3] = c * vx + s * vy, -s * vx + c * vy
         hist_VT5[..., 4] = wrap_to_pi(hist_VT5[..., 4] - h0)
         hist_VT5[~hmask_VT] = 0.0
 
@@ -171,7 +172,9 @@ class SceneStateBuilder:
         )
         routes_VKT3 = np.zeros((n1, cfg.num_routes, cfg.route_points, 3))
         rmask_VKT = np.zeros((n1, cfg.num_routes, cfg.route_points), dtype=bool)
-        routes_VKT3[: len(rows), ..., :2] = (world_VKT3[..., :2] - (x0, y0)) @ rot
+        rx, ry = world_VKT3[..., 0] - x0, world_VKT3[..., 1] - y0
+        routes_VKT3[: len(rows), ..., 0] = c * rx + s * ry
+        routes_VKT3[: len(rows), ..., 1] = -s * rx + c * ry
         routes_VKT3[: len(rows), ..., 2] = wrap_to_pi(world_VKT3[..., 2] - h0)
         rmask_VKT[: len(rows)] = wmask_VKT
         routes_VKT3[~rmask_VKT] = 0.0
