@@ -17,6 +17,7 @@ import sys
 from scenerep.agents.registry import make_rule_based
 from scenerep.agents.rule_based import GapAcceptanceDriver
 from scenerep.envs.scenario_env import ScenarioEnv
+from scenerep.evaluation import run_episode
 
 
 def main(argv: list[str]) -> None:
@@ -29,15 +30,7 @@ def main(argv: list[str]) -> None:
     env = ScenarioEnv(scenario=scenario, split="train", backend_kwargs={"flow_scale": flow},
                       state={"n_neighbours": n})
     driver = make_rule_based("careful", env)
-    outcomes: collections.Counter[str] = collections.Counter()
-    for episode in range(episodes):
-        obs, info = env.reset(seed=episode)
-        driver.reset()
-        while True:
-            obs, _, terminated, truncated, info = env.step(driver.act(obs, info))
-            if terminated or truncated:
-                break
-        outcomes[info["outcome"]] += 1
+    outcomes = collections.Counter(run_episode(env, driver, episode, None).outcome for episode in range(episodes))
     print(scenario, flow, n, argv[4:], {k: round(100 * v / episodes) for k, v in outcomes.items()})
 
 

@@ -16,6 +16,7 @@ import sys
 
 from scenerep.agents.rule_based import RDM, RuleBasedDriver
 from scenerep.envs.scenario_env import ScenarioEnv
+from scenerep.evaluation import run_episode
 
 
 def main(argv: list[str]) -> None:
@@ -29,15 +30,7 @@ def main(argv: list[str]) -> None:
         changes[name] = type(getattr(RDM, name))(value) if not isinstance(getattr(RDM, name), bool) else value == "True"
     env = ScenarioEnv(scenario=scenario, split="train")
     driver = RuleBasedDriver(env.backend.lane_graph, env.backend.mission, dataclasses.replace(RDM, **changes))
-    outcomes: collections.Counter[str] = collections.Counter()
-    for episode in range(episodes):
-        obs, info = env.reset(seed=episode)
-        driver.reset()
-        while True:
-            obs, _, terminated, truncated, info = env.step(driver.act(obs, info))
-            if terminated or truncated:
-                break
-        outcomes[info["outcome"]] += 1
+    outcomes = collections.Counter(run_episode(env, driver, episode, None).outcome for episode in range(episodes))
     env.close()
     print(scenario, changes, {k: round(100 * v / episodes) for k, v in sorted(outcomes.items())})
 

@@ -154,16 +154,11 @@ class SceneStateBuilder:
         flat.extend([pad] * (t_h * (n1 - len(rows))))
         hist_VT5 = np.array(flat, dtype=np.float64).reshape(n1, t_h, 5)
         hmask_VT = np.arange(t_h)[None, :] >= (t_h - len_V)[:, None]
-        # Ego frame: positions offset and rotated, velocities rotated, headings relative.
-        # (Written element-wise, not as a matrix product, so the numbers are the same to
-        # the last bit as the earlier code's: training runs stay reproducible.)
-        x0, y0, h0 = pose
-        c, s = _rotation(h0)
-        dx, dy = hist_VT5[..., 0] - x0, hist_VT5[..., 1] - y0
+        # Ego frame: positions and headings by `to_ego_frame`, velocities rotated the same way.
+        hist_VT5[..., :2], hist_VT5[..., 4] = to_ego_frame(hist_VT5[..., :2], hist_VT5[..., 4], pose)
+        c, s = _rotation(pose[2])
         vx, vy = hist_VT5[..., 2].copy(), hist_VT5[..., 3].copy()
-        hist_VT5[..., 0], hist_VT5[..., 1] = c * dx + s * dy, -s * dx + c * dy
         hist_VT5[..., 2], hist_VT5[..., 3] = c * vx + s * vy, -s * vx + c * vy
-        hist_VT5[..., 4] = wrap_to_pi(hist_VT5[..., 4] - h0)
         hist_VT5[~hmask_VT] = 0.0
 
         allowed = [ego_allowed_lanes] + [None] * (len(rows) - 1)
@@ -172,10 +167,9 @@ class SceneStateBuilder:
         )
         routes_VKT3 = np.zeros((n1, cfg.num_routes, cfg.route_points, 3))
         rmask_VKT = np.zeros((n1, cfg.num_routes, cfg.route_points), dtype=bool)
-        rx, ry = world_VKT3[..., 0] - x0, world_VKT3[..., 1] - y0
-        routes_VKT3[: len(rows), ..., 0] = c * rx + s * ry
-        routes_VKT3[: len(rows), ..., 1] = -s * rx + c * ry
-        routes_VKT3[: len(rows), ..., 2] = wrap_to_pi(world_VKT3[..., 2] - h0)
+        routes_VKT3[: len(rows), ..., :2], routes_VKT3[: len(rows), ..., 2] = to_ego_frame(
+            world_VKT3[..., :2], world_VKT3[..., 2], pose
+        )
         rmask_VKT[: len(rows)] = wmask_VKT
         routes_VKT3[~rmask_VKT] = 0.0
 

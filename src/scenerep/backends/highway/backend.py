@@ -144,6 +144,7 @@ class HighwayBackend:
                                                                  scenario.platoons.green_fraction)
         else:
             self.signal = None
+        self._green_share = self.signal[1] if self.signal else 1.0  # arrival rates scale by 1 / this
         self.scenario = scenario
         self.split = split
         self.drivers = scenario.splits[split].drivers
@@ -181,8 +182,8 @@ class HighwayBackend:
         self.driver_types = DriverParams.sample_types(self.drivers, rng)
         # Arrivals are drawn on a clock that runs only while the upstream signal is green
         # (always, for Poisson arrivals), at the flow's rate scaled up to its green share.
-        green = self.signal[1] if self.signal else 1.0
-        self._arrival = [rng.exponential(3600.0 * green / f.rate) if f.rate > 0 else np.inf for f in self.layout.flows]
+        self._arrival = [rng.exponential(3600.0 * self._green_share / f.rate) if f.rate > 0 else np.inf
+                         for f in self.layout.flows]
         self._green_time = 0.0
         self._phase = rng.uniform(0.0, self.signal[0]) if self.signal else 0.0
         self._next_id = 1
@@ -248,7 +249,6 @@ class HighwayBackend:
     def _spawn(self) -> None:
         if not self.signal_green():
             return
-        green = self.signal[1] if self.signal else 1.0
         for k, flow in enumerate(self.layout.flows):
             if self._green_time < self._arrival[k]:
                 continue
@@ -264,7 +264,7 @@ class HighwayBackend:
                 if abs(lat_v) < roads.W / 2 and 0.0 <= s_v < gap:
                     gap = s_v
             v_safe = float(np.sqrt(2.0 * 4.0 * max(gap - 8.0, 0.0)))
-            self._arrival[k] = self._green_time + self.rng.exponential(3600.0 * green / flow.rate)
+            self._arrival[k] = self._green_time + self.rng.exponential(3600.0 * self._green_share / flow.rate)
             t = self.driver_types[int(self.rng.integers(len(self.driver_types)))]
             params = DriverParams.sample(t, self.drivers, self.rng)
             speed = min(params.speed_factor * lane.speed_limit, v_safe)
