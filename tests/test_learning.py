@@ -17,7 +17,7 @@ from scenerep.evaluation import evaluate
 from scenerep.scene.raster import RasterConfig
 from scenerep.training.dataset import EpisodeDataset
 from scenerep.training.runs import RunPolicy
-from scenerep.training.trainer import TrainConfig, Trainer, load_agent
+from scenerep.training.trainer import TrainConfig, Trainer
 
 pytestmark = pytest.mark.slow
 
@@ -25,7 +25,14 @@ EPISODES = 30  # test-split episodes for every policy
 MARGIN = 0.3  # success-rate margin over the random policy
 STEPS = 2500  # agent steps of training (warm-up included)
 FRAME_SKIP = 3  # decisions every 0.3 s, as the authors' code
-LEARNER = dict(warmup_steps=300, lr=3e-4, init_alpha=0.1, buffer_size=STEPS)
+#: Initial alpha 0.01, not 0.1: the soft value of an unfinished episode, about
+#: alpha H / (1 - gamma), must stay below the +1 goal reward, or waiting behind the slow
+#: car until the time limit is worth more to the soft critic than passing it (the README's
+#: design note on the temperature). From 0.1 the temperature was still 0.03-0.06 after
+#: 2 500 steps (soft value 3-6): training success stalled at 45-65%, stagnation grew, and
+#: the deterministic policy scored 0-77% on the test episodes depending on the seed and the
+#: machine's kernels; from 0.01 the scenerep and slt-no-routes presets reached 100%.
+LEARNER = dict(warmup_steps=300, lr=3e-4, init_alpha=0.01, buffer_size=STEPS)
 
 
 class RandomPolicy:
@@ -47,16 +54,17 @@ def random_success() -> float:
 
 #: Per-baseline settings for this small task (their own defaults otherwise): DrQ with a
 #: batch of 32 and a narrower CNN so its image updates fit the CI budget; PPO with
-#: shorter rollouts.
+#: 4 epochs per rollout and an entropy weight of 0.02 instead of the authors' 0.05, at
+#: which its policy stayed near uniform (entropy 1.3 of at most 1.39) for 14 000 steps.
 BASELINE = {
     "drq": dict(LEARNER, batch_size=32, cnn_channels=(16, 32, 32, 64)),
-    "ppo": dict(rollout_steps=512, epochs=4, lr=3e-4, entropy_coef=0.05, cnn_channels=(16, 32, 32, 64)),
+    "ppo": dict(rollout_steps=512, epochs=4, lr=3e-4, entropy_coef=0.02, cnn_channels=(16, 32, 32, 64)),
 }
-#: PPO is on-policy and needs more samples; its updates also oscillate, so its test, like
-#: the paper's protocol, evaluates the best checkpoint (highest training success over 20
-#: episodes), not the last policy (measured: best 100%, last 33% on the same episodes).
+#: PPO is on-policy and needs more samples. Its last policy is tested: the "best"
+#: checkpoint (highest training success of the stochastic policy over 20 episodes) says
+#: little about the deterministic policy (measured at entropy 0.02, seeds 0 / 1 / 2:
+#: best 0 / 0 / 33%, last 100 / 53 / 100% on the 30 test episodes).
 STEPS_OF = {"ppo": 14_000}
-TEST_BEST = {"ppo"}
 
 
 def _trained_success(tmp_path, preset: str, lr: float | None = None) -> float:
@@ -69,7 +77,7 @@ def _trained_success(tmp_path, preset: str, lr: float | None = None) -> float:
         overrides["lr"] = lr
     trainer = Trainer(cfg, default_config(preset, **overrides), tmp_path / preset, progress=False)
     trainer.train()
-    agent = load_agent(tmp_path / preset, "best", "cpu")[0] if preset in TEST_BEST else trainer.agent
+    agent = trainer.agent
     env_kwargs = {"frame_skip": FRAME_SKIP, "raster": RasterConfig() if preset in IMAGE_AGENTS else None}
     return evaluate(lambda env: RunPolicy(agent), "overtake", "test", EPISODES, progress=False,
                     env_kwargs=env_kwargs)["success_rate"]
