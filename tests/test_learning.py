@@ -28,8 +28,8 @@ FRAME_SKIP = 3  # decisions every 0.3 s, as the authors' code
 #: Initial alpha 0.01, not 0.1: the soft value of an unfinished episode, about
 #: alpha H / (1 - gamma), must stay below the +1 goal reward, or waiting behind the slow
 #: car until the time limit is worth more to the soft critic than passing it (the README's
-#: design note on the temperature). From 0.1 the temperature was still 0.03-0.06 after
-#: 2 500 steps (soft value 3-6): training success stalled at 45-65%, stagnation grew, and
+#: design note on the temperature). From 0.1 the temperature was still 0.056 after
+#: 2 500 steps (soft value about 7): training success stalled at 45-65%, stagnation grew, and
 #: the deterministic policy scored 0-77% on the test episodes depending on the seed and the
 #: machine's kernels; from 0.01 the scenerep and slt-no-routes presets reached 100%.
 LEARNER = dict(warmup_steps=300, lr=3e-4, init_alpha=0.01, buffer_size=STEPS)
@@ -62,25 +62,36 @@ BASELINE = {
 }
 #: PPO is on-policy and needs more samples. Its last policy is tested: the "best"
 #: checkpoint (highest training success of the stochastic policy over 20 episodes) says
-#: little about the deterministic policy (measured at entropy 0.02, seeds 0 / 1 / 2:
-#: best 0 / 0 / 33%, last 100 / 53 / 100% on the 30 test episodes).
+#: little about the deterministic policy (measured at entropy 0.02, seeds 0 / 1 / 2 / 3:
+#: best 0 / 0 / 33 / 100%, last 100 / 53 / 100 / 100% on the 30 test episodes).
 STEPS_OF = {"ppo": 14_000}
 
 
-def _trained_success(tmp_path, preset: str, lr: float | None = None) -> float:
-    torch.manual_seed(0)
-    steps = STEPS_OF.get(preset, STEPS)
-    cfg = TrainConfig(agent=preset, scenario="overtake", steps=steps, seed=0, log_every=500, checkpoint_every=100,
+def train_on_overtake(out_dir, preset: str, seed: int = 0, steps: int | None = None,
+                      overrides: dict | None = None) -> Trainer:
+    """This test's training of `preset` (its settings, then `overrides`); also used by
+    `scripts/learning_probe.py`."""
+    torch.manual_seed(seed)
+    steps = steps or STEPS_OF.get(preset, STEPS)
+    cfg = TrainConfig(agent=preset, scenario="overtake", steps=steps, seed=seed, log_every=500, checkpoint_every=100,
                       frame_skip=FRAME_SKIP)
-    overrides = dict(BASELINE.get(preset, {**LEARNER, "buffer_size": steps}))
-    if lr is not None:
-        overrides["lr"] = lr
-    trainer = Trainer(cfg, default_config(preset, **overrides), tmp_path / preset, progress=False)
+    settings = dict(BASELINE.get(preset, {**LEARNER, "buffer_size": steps}))
+    settings.update(overrides or {})
+    trainer = Trainer(cfg, default_config(preset, **settings), out_dir, progress=False)
     trainer.train()
-    agent = trainer.agent
+    return trainer
+
+
+def overtake_success(agent, preset: str) -> float:
+    """Deterministic success rate of a trained agent on this test's test episodes."""
     env_kwargs = {"frame_skip": FRAME_SKIP, "raster": RasterConfig() if preset in IMAGE_AGENTS else None}
     return evaluate(lambda env: RunPolicy(agent), "overtake", "test", EPISODES, progress=False,
                     env_kwargs=env_kwargs)["success_rate"]
+
+
+def _trained_success(tmp_path, preset: str, lr: float | None = None) -> float:
+    trainer = train_on_overtake(tmp_path / preset, preset, overrides=None if lr is None else {"lr": lr})
+    return overtake_success(trainer.agent, preset)
 
 
 @pytest.mark.parametrize("preset", [*PRESETS, "ppo"])
