@@ -14,10 +14,10 @@ import ast
 import collections
 import sys
 
-from scenerep.agents.registry import make_rule_based
 from scenerep.agents.rule_based import GapAcceptanceDriver
+from scenerep.envs.episode import run_episode
 from scenerep.envs.scenario_env import ScenarioEnv
-from scenerep.evaluation import run_episode
+from scenerep.registry import make_rule_based
 
 
 def main(argv: list[str]) -> None:

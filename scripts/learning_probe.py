@@ -18,7 +18,7 @@ import importlib.util
 import json
 import pathlib
 
-from scenerep.training.trainer import load_agent
+from scenerep.runs import load_agent
 
 TESTS = pathlib.Path(__file__).resolve().parents[1] / "tests" / "test_learning.py"
 

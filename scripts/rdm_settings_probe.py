@@ -15,8 +15,8 @@ import dataclasses
 import sys
 
 from scenerep.agents.rule_based import RDM, RuleBasedDriver
+from scenerep.envs.episode import run_episode
 from scenerep.envs.scenario_env import ScenarioEnv
-from scenerep.evaluation import run_episode
 
 
 def main(argv: list[str]) -> None:

@@ -88,7 +88,7 @@ def _evaluation(tmp_path, name, seed, success, which="best", record_run=True, **
     """A run folder with config.json and one evaluation of it (eval.json)."""
     import json
 
-    from scenerep.analysis.curves import flat_settings
+    from scenerep.runs import flat_settings
 
     run = tmp_path / name
     run.mkdir()

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import torch
 
+from scenerep.agents.augment import random_rotation, rotate_scene, wrap_angle
 from scenerep.bench.learner import random_scene
 from scenerep.scene.spaces import CANDIDATE_ROUTES, MOTION_HISTORY, MOTION_MASK, ROUTE_MASK, StateConfig
-from scenerep.training.augment import random_rotation, rotate_scene, wrap_angle
 
 CFG = StateConfig(n_neighbours=3, history_steps=5, num_routes=2, route_points=4)
 

@@ -12,20 +12,20 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from scenerep.agents.dt import record_episode
-from scenerep.agents.registry import build_agent, default_config
-from scenerep.agents.sac import make_agent
+from scenerep.agents.augment import random_shift
+from scenerep.agents.sac import SACConfig
 from scenerep.bench.learner import random_scene
 from scenerep.cli import main
+from scenerep.collect import record_episode
+from scenerep.data.episodes import EpisodeDataset
+from scenerep.data.replay import ReplayBuffer
 from scenerep.envs.scenario_env import ScenarioEnv, env_observation_space
 from scenerep.models.recurrent import RecurrentSceneEncoder
+from scenerep.registry import build_agent, default_config, make_trainer
+from scenerep.runs import load_agent
 from scenerep.scene.raster import CHANNELS, RasterConfig
 from scenerep.scene.spaces import BEV, MOTION_HISTORY, MOTION_MASK, OBS_KEYS, StateConfig
-from scenerep.training.augment import random_shift
-from scenerep.training.config import AgentConfig
-from scenerep.training.dataset import EpisodeDataset
-from scenerep.training.replay import ReplayBuffer
-from scenerep.training.trainer import TrainConfig, Trainer, load_agent
+from scenerep.training.config import TrainConfig
 
 STATE = StateConfig()
 
@@ -87,7 +87,7 @@ def _moved(agent, update) -> dict[str, bool]:
 @pytest.mark.parametrize("name", ["sac-lstm", "drq"])
 def test_sac_baseline_losses_move_their_own_parameters(name):
     space = env_observation_space(STATE, RasterConfig() if name == "drq" else None)
-    agent = make_agent(name, space, default_config(name, batch_size=8, drq_views=2), seed=0)
+    agent = build_agent(name, space, default_config(name, batch_size=8, drq_views=2), seed=0)
     buf = _vector_buffer(space)
     batch = buf.sample(8)
     losses = agent.compute_losses(batch)
@@ -159,7 +159,7 @@ PPO_TINY = dict(rollout_steps=32, epochs=2, minibatch_size=16, encoder_width=32,
 def _ppo_trainer(tmp_path, name, steps=100, resume=False):
     cfg = TrainConfig(agent="ppo", scenario="overtake", steps=steps, seed=0, log_every=32, checkpoint_every=1,
                       frame_skip=3, threads=1)
-    return Trainer(cfg, default_config("ppo", **PPO_TINY), tmp_path / name, resume=resume, progress=False)
+    return make_trainer(cfg, default_config("ppo", **PPO_TINY), tmp_path / name, resume=resume, progress=False)
 
 
 def test_ppo_trains_through_the_shared_trainer(tmp_path):
@@ -242,7 +242,7 @@ def test_ppo_and_dt_build_from_the_registry():
     with pytest.raises(ValueError, match="raster"):
         build_agent("ppo", env_observation_space(STATE), default_config("ppo"), "cpu", 0)
     with pytest.raises(ValueError, match="raster"):
-        make_agent("drq", STATE, AgentConfig())
+        build_agent("drq", env_observation_space(STATE), SACConfig())
     dt = build_agent("dt", space, default_config("dt"), "cpu", 0)
     assert dt.config.context == 20
     assert set(OBS_KEYS) <= set(space.spaces)

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from scenerep.agents.sac import make_agent
+from scenerep.agents.sac import SACConfig
 from scenerep.bench.learner import random_scene
-from scenerep.scene.spaces import StateConfig
+from scenerep.registry import build_agent
+from scenerep.scene.spaces import StateConfig, observation_space
 from scenerep.training.checkpoint import (
     CheckpointError,
     capture_rng_state,
@@ -19,14 +20,13 @@ from scenerep.training.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from scenerep.training.config import AgentConfig
 
 CFG = StateConfig(n_neighbours=2, history_steps=3, num_routes=2, route_points=3)
-AGENT_CFG = AgentConfig(width=16, critic_hidden=(16,), actor_hidden=(16,), slt_projector_hidden=16)
+AGENT_CFG = SACConfig(width=16, critic_hidden=(16,), actor_hidden=(16,), slt_projector_hidden=16)
 
 
 def small_agent(seed: int = 0):
-    return make_agent("scenerep", CFG, AGENT_CFG, seed=seed)
+    return build_agent("scenerep", observation_space(CFG), AGENT_CFG, seed=seed)
 
 
 def test_roundtrip_agent_config_and_rng(tmp_path):
@@ -39,7 +39,7 @@ def test_roundtrip_agent_config_and_rng(tmp_path):
     ck = load_checkpoint(path, restore_rng=True)
     assert (random.random(), np.random.rand(), torch.rand(1)) == expected  # RNG rewound to save time
     assert ck.state["step"] == 42 and ck.meta == {"note": "x"}
-    assert AgentConfig.from_dict(ck.config) == AGENT_CFG
+    assert SACConfig.from_dict(ck.config) == AGENT_CFG
     other = small_agent(seed=5)
     other.load_state_dict(ck.state["agent"])
     obs = random_scene(np.random.default_rng(0), CFG)

@@ -9,8 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from scenerep.agents.dt import COLLECT_EPISODE_OFFSET, DTAgent, DTConfig, DTPolicy, collect_dataset
+from scenerep.agents.dt import DTAgent, DTConfig, DTPolicy
+from scenerep.agents.sac import SACConfig
+from scenerep.collect import COLLECT_EPISODE_OFFSET, collect_dataset
+from scenerep.data.episodes import Episode, EpisodeDataset
 from scenerep.models.decision_transformer import DecisionTransformer
+from scenerep.registry import make_trainer
 from scenerep.scene.spaces import (
     CANDIDATE_ROUTES,
     MOTION_HISTORY,
@@ -20,9 +24,7 @@ from scenerep.scene.spaces import (
     StateConfig,
     observation_space,
 )
-from scenerep.training.config import AgentConfig
-from scenerep.training.dataset import Episode, EpisodeDataset
-from scenerep.training.trainer import TrainConfig, Trainer
+from scenerep.training.config import TrainConfig
 
 SMALL = StateConfig(n_neighbours=2, history_steps=4, num_routes=2, route_points=3)
 
@@ -224,7 +226,7 @@ def test_warmup_state_dict_and_nan(tmp_path):
     assert not torch.equal(p0, next(other_seed.model.parameters()))
     with torch.no_grad():
         next(agent.model.parameters()).fill_(float("nan"))
-    from scenerep.agents.sac import NonFiniteLossError
+    from scenerep.agents.common import NonFiniteLossError
 
     with pytest.raises(NonFiniteLossError, match="loss_action"):
         agent.update(w)
@@ -278,9 +280,9 @@ def test_policy_keeps_context_and_return_to_go():
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("dt") / "run"
-    Trainer(TrainConfig(agent="mst-no-routes", scenario="overtake", steps=60, frame_skip=3, log_every=20,
+    make_trainer(TrainConfig(agent="mst-no-routes", scenario="overtake", steps=60, frame_skip=3, log_every=20,
                         checkpoint_every=1, overlap=False),
-            AgentConfig(warmup_steps=20, batch_size=8, buffer_size=200, width=16, heads=2), run,
+            SACConfig(warmup_steps=20, batch_size=8, buffer_size=200, width=16, heads=2), run,
             progress=False).train()
     return run
 
@@ -303,7 +305,7 @@ def test_collect_with_the_trained_agent(tiny_run, tmp_path):
 def test_an_interrupted_collection_resumes_to_the_same_dataset(tiny_run, tmp_path, monkeypatch):
     """Episodes so far are saved every `save_every` episodes; a resumed collection (the
     action noise is seeded per episode) ends with exactly the uninterrupted one's data."""
-    from scenerep.agents import dt
+    from scenerep import collect as dt
 
     whole = collect_dataset(tiny_run, 10, out=tmp_path / "whole.npz", max_attempts=4, device="cpu",
                             progress=False, save_every=1)

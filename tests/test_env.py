@@ -144,7 +144,7 @@ def test_outcome_timeout_truncates():
 @pytest.mark.parametrize("name", ["roundabout_a", "roundabout_b", "roundabout_c", "left_turn"])
 def test_each_paper_scenario_is_reachable_without_traffic(name):
     env = ScenarioEnv(name, backend_kwargs={"flow_scale": 0.0})
-    from scenerep.agents.registry import make_rule_based
+    from scenerep.registry import make_rule_based
 
     pol = make_rule_based("rdm", env)
     obs, info = env.reset(seed=0)

@@ -9,15 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from scenerep.agents.dt import DTPolicy, record_episode
-from scenerep.agents.registry import IMAGE_AGENTS, build_agent, default_config
-from scenerep.agents.sac import PRESETS
+from scenerep.agents.dt import DTPolicy
+from scenerep.collect import record_episode
+from scenerep.data.episodes import EpisodeDataset
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.evaluation import evaluate
+from scenerep.registry import IMAGE_AGENTS, PRESETS, build_agent, default_config, make_trainer
+from scenerep.runs import RunPolicy
 from scenerep.scene.raster import RasterConfig
-from scenerep.training.dataset import EpisodeDataset
-from scenerep.training.runs import RunPolicy
-from scenerep.training.trainer import TrainConfig, Trainer
+from scenerep.training.config import TrainConfig
+from scenerep.training.trainer import Trainer
 
 pytestmark = pytest.mark.slow
 
@@ -77,7 +78,7 @@ def train_on_overtake(out_dir, preset: str, seed: int = 0, steps: int | None = N
                       frame_skip=FRAME_SKIP)
     settings = dict(BASELINE.get(preset, {**LEARNER, "buffer_size": steps}))
     settings.update(overrides or {})
-    trainer = Trainer(cfg, default_config(preset, **settings), out_dir, progress=False)
+    trainer = make_trainer(cfg, default_config(preset, **settings), out_dir, progress=False)
     trainer.train()
     return trainer
 

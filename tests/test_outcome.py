@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scenerep.backends.base import Mission
 from scenerep.scene.lane_graph import Lane, LaneGraph, polyline
 from scenerep.scene.outcome import Outcome, OutcomeJudge, reward
+from scenerep.scene.world import Mission
 
 
 def make_lane(lane_id: str, points, successors=(), **kw) -> Lane:

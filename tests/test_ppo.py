@@ -10,16 +10,9 @@ import pytest
 import torch
 from torch import nn
 
-from scenerep.agents.ppo import (
-    PPOAgent,
-    PPOConfig,
-    RolloutBuffer,
-    clipped_surrogate,
-    compute_gae,
-    log_prob,
-    sample_action,
-)
-from scenerep.agents.sac import NonFiniteLossError
+from scenerep.agents.common import NonFiniteLossError
+from scenerep.agents.ppo import PPOAgent, PPOConfig, clipped_surrogate
+from scenerep.data.rollout import RolloutBuffer, compute_gae
 
 SPACE = gym.spaces.Dict({"x": gym.spaces.Box(-1.0, 1.0, (2,), np.float32)})
 SMALL = PPOConfig(rollout_steps=64, epochs=2, minibatch_size=16, latent_dim=32)
@@ -141,9 +134,9 @@ def test_log_prob_from_stored_u_matches_sampling():
         agent.actor.mean.bias[0] += 12.0  # dim 0 saturates: tanh(u) == 1 exactly in float32
     h = torch.randn(256, 32, generator=torch.Generator().manual_seed(3)) * 3
     with torch.no_grad():
-        a, u, logp = sample_action(agent.actor, h, torch.Generator().manual_seed(7))
+        a, u, logp = agent.actor.sample_pre_tanh(h, torch.Generator().manual_seed(7))
         a_ref, logp_ref = agent.actor.sample(h, torch.Generator().manual_seed(7))
-        logp_again = log_prob(agent.actor, h, u)
+        logp_again = agent.actor.log_prob(h, u)
     assert (a[:, 0] == 1.0).sum() > 100  # atanh(a) would be infinite here
     torch.testing.assert_close(a, a_ref)
     assert torch.equal(logp_again, logp)  # the update's recomputation is the collection value

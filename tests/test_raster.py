@@ -7,10 +7,10 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from scenerep.backends.base import VehicleStates
 from scenerep.scene.lane_graph import Lane, LaneGraph, polyline
 from scenerep.scene.raster import CHANNELS, COLOURS_C3, BevRasterizer, RasterConfig, colourise, write_png
 from scenerep.scene.state import from_ego_frame
+from scenerep.scene.world import VehicleStates
 
 DRIVABLE, MARKINGS, VEHICLES, EGO, ROUTE = (CHANNELS.index(c) for c in
                                             ("drivable", "lane_markings", "vehicles", "ego", "route"))

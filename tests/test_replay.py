@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from scenerep.bench.learner import random_scene
+from scenerep.data.replay import ReplayBatch, ReplayBuffer
 from scenerep.scene.spaces import MOTION_HISTORY, MOTION_MASK, OBS_KEYS, StateConfig
-from scenerep.training.replay import ReplayBatch, ReplayBuffer
 
 CFG = StateConfig(n_neighbours=2, history_steps=3, num_routes=2, route_points=3)
 RNG = np.random.default_rng(0)

@@ -8,14 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from scenerep.agents.sac import PRESETS, NonFiniteLossError, make_agent
+from scenerep.agents.common import NonFiniteLossError
+from scenerep.agents.sac import SACConfig
 from scenerep.bench.learner import bench_learner, fill_replay, random_scene
+from scenerep.data.replay import ReplayBatch, ReplayBuffer
+from scenerep.registry import PRESETS, build_agent
 from scenerep.scene.spaces import StateConfig, observation_space
-from scenerep.training.config import AgentConfig
-from scenerep.training.replay import ReplayBatch, ReplayBuffer
 
 CFG = StateConfig(n_neighbours=2, history_steps=4, num_routes=2, route_points=4)
-AGENT_CFG = AgentConfig(
+AGENT_CFG = SACConfig(
     width=16,
     heads=2,
     type_embedding_dim=4,
@@ -34,8 +35,8 @@ def batches() -> list[ReplayBatch]:
 
 
 def agent(preset: str = "scenerep", seed: int = 0, **cfg):
-    config = AgentConfig(**{**AGENT_CFG.to_dict(), **cfg})
-    return make_agent(preset, CFG, config, seed=seed)
+    config = SACConfig(**{**AGENT_CFG.to_dict(), **cfg})
+    return build_agent(preset, observation_space(CFG), config, seed=seed)
 
 
 def snapshot(module: torch.nn.Module | None) -> dict[str, torch.Tensor]:
@@ -150,7 +151,7 @@ def test_state_dict_roundtrip_gives_identical_actions(batches):
 @pytest.mark.parametrize("preset", sorted(p for p, f in PRESETS.items() if f["encoder"] != "cnn"))
 def test_presets_update_and_act(batches, preset):
     """Every vector-state preset (DrQ's image agent: tests/test_baselines.py)."""
-    ag = make_agent(preset, observation_space(CFG), AGENT_CFG, seed=0)
+    ag = build_agent(preset, observation_space(CFG), AGENT_CFG, seed=0)
     out = ag.update(batches[0])
     for key in ("loss_critic", "loss_actor", "loss_alpha", "alpha", "entropy", "q_mean"):
         assert key in out and np.isfinite(out[key])
@@ -193,7 +194,7 @@ def test_slt_lr_scale_scales_only_the_slt_step(batches):
     assert slt_tenth == pytest.approx(0.1 * slt_full, rel=0.05)
     assert all(torch.equal(a, b) for a, b in zip(critic_full, critic_tenth))
     with pytest.raises(ValueError, match="slt_lr_scale"):
-        AgentConfig(slt_lr_scale=0.0)
+        SACConfig(slt_lr_scale=0.0)
 
 
 def test_bf16_autocast_update(batches):
@@ -203,7 +204,7 @@ def test_bf16_autocast_update(batches):
 
 
 def test_bench_learner_smoke(tmp_path):
-    cfg = AgentConfig(**{**AGENT_CFG.to_dict(), "buffer_size": 200})
+    cfg = SACConfig(**{**AGENT_CFG.to_dict(), "buffer_size": 200})
     res = bench_learner(tmp_path / "bench.json", iters=1, warmup=1, config=cfg, fill=100)
     for key in ("full_update_ms", "mlp_sac_update_ms", "ratio", "replay_bytes_per_transition"):
         assert res[key] > 0
@@ -270,7 +271,7 @@ def test_projector_batchnorm_agent_trains_saves_and_loads(batches, tmp_path):
 
 def test_projector_batchnorm_needs_two_rows():
     with pytest.raises(ValueError, match="slt_projector_batchnorm"):
-        AgentConfig(slt_projector_batchnorm=True, batch_size=1, slt_horizon=1)
+        SACConfig(slt_projector_batchnorm=True, batch_size=1, slt_horizon=1)
 
 
 def _slt_loss_at(ag, batch, state):
@@ -324,4 +325,4 @@ def test_momentum_projector_follows_polyak_and_saves(batches, tmp_path):
 
 def test_unknown_slt_target_names_the_valid_ones():
     with pytest.raises(ValueError, match="unknown slt_target 'ema'; valid: online, momentum"):
-        AgentConfig(slt_target="ema")
+        SACConfig(slt_target="ema")

@@ -23,11 +23,11 @@ if missing_system_libraries():
     pytest.skip(f"sumo lacks system libraries {missing_system_libraries()}: apt-get install {SYSTEM_PACKAGES}",
                 allow_module_level=True)
 
-from scenerep.agents.registry import make_rule_based  # noqa: E402
 from scenerep.backends.base import SimError  # noqa: E402
 from scenerep.backends.smarts.backend import SmartsBackend  # noqa: E402
 from scenerep.backends.smarts.runtime import live_sumos, process_stat, sumo_children  # noqa: E402
 from scenerep.envs.scenario_env import ScenarioEnv  # noqa: E402
+from scenerep.registry import make_rule_based  # noqa: E402
 from scenerep.scenarios.catalog import PAPER_SCENARIOS, get_scenario  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
@@ -221,15 +221,16 @@ def test_train_smoke_and_evaluate_run(tmp_path, overlap):
     """`scenerep train --backend smarts` (a few hundred steps on left_turn) writes a run whose
     last checkpoint evaluates on SMARTS; with `overlap` the simulator runs in a worker
     process, and its sumo (seen as the worker's child during training) is gone after close."""
+    from scenerep.agents.sac import SACConfig
     from scenerep.cli import main
-    from scenerep.training.config import AgentConfig
-    from scenerep.training.trainer import TrainConfig, Trainer
+    from scenerep.registry import make_trainer
+    from scenerep.training.config import TrainConfig
 
     orphans_before = _orphan_sumos()
     cfg = TrainConfig(agent="scenerep", scenario="left_turn", backend="smarts", steps=200, frame_skip=3,
                       log_every=100, checkpoint_every=1, overlap=overlap, threads=1)
     run = tmp_path / "run"
-    trainer = Trainer(cfg, AgentConfig(warmup_steps=100, batch_size=8, buffer_size=400, width=16, heads=2), run,
+    trainer = make_trainer(cfg, SACConfig(warmup_steps=100, batch_size=8, buffer_size=400, width=16, heads=2), run,
                       progress=False)
     worker_sumos: set[int] = set()
     if overlap:

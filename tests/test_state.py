@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scenerep.backends.base import VehicleStates
 from scenerep.scene.lane_graph import Lane, LaneGraph, polyline
 from scenerep.scene.spaces import (
     CANDIDATE_ROUTES,
@@ -17,6 +16,7 @@ from scenerep.scene.spaces import (
     observation_space,
 )
 from scenerep.scene.state import SceneStateBuilder, from_ego_frame, to_ego_frame
+from scenerep.scene.world import VehicleStates
 
 CFG = StateConfig()
 

@@ -8,8 +8,7 @@ import pytest
 
 from scenerep.backends.highway.traffic import TrafficVehicle
 from scenerep.envs.scenario_env import ScenarioEnv
-from scenerep.scenarios.catalog import get_scenario, with_drivers
-from scenerep.training.runs import parse_drivers
+from scenerep.scenarios.catalog import get_scenario, parse_drivers, with_drivers
 
 
 @pytest.fixture

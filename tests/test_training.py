@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from scenerep.agents.sac import PRESETS
+from scenerep.agents.sac import SACConfig
 from scenerep.cli import main
+from scenerep.registry import PRESETS, make_trainer
+from scenerep.runs import load_agent
 from scenerep.training.checkpoint import CheckpointError
-from scenerep.training.config import AgentConfig
-from scenerep.training.trainer import TrainConfig, Trainer, load_agent
+from scenerep.training.config import TrainConfig
 
 TINY = dict(warmup_steps=40, batch_size=8, buffer_size=600)
 
@@ -21,7 +22,7 @@ TINY = dict(warmup_steps=40, batch_size=8, buffer_size=600)
 def _train(tmp_path, name="run", steps=120, agent="scenerep", **kw):
     cfg = TrainConfig(agent=agent, scenario="overtake", steps=steps, seed=kw.pop("seed", 0), log_every=40,
                       checkpoint_every=1, threads=1, **kw)
-    trainer = Trainer(cfg, AgentConfig(**TINY), tmp_path / name, progress=False)
+    trainer = make_trainer(cfg, SACConfig(**TINY), tmp_path / name, progress=False)
     return trainer, trainer.train()
 
 
@@ -53,11 +54,11 @@ def test_resume_is_exact(tmp_path):
     _, full = _train(tmp_path, "full", steps=260)
     cfg = TrainConfig(agent="scenerep", scenario="overtake", steps=260, seed=0, log_every=40,
                       checkpoint_every=1, threads=1)
-    first = Trainer(cfg, AgentConfig(**TINY), tmp_path / "cut", progress=False)
+    first = make_trainer(cfg, SACConfig(**TINY), tmp_path / "cut", progress=False)
     c = first.train(stop_after_episodes=2)
     assert c.episodes == 2 and 40 < c.step < 260  # killed mid-run, after learning started
     del first
-    second = Trainer(cfg, AgentConfig(**TINY), tmp_path / "cut", resume=True, progress=False)
+    second = make_trainer(cfg, SACConfig(**TINY), tmp_path / "cut", resume=True, progress=False)
     assert second.counters.step == c.step
     resumed = second.train()
     assert resumed.step == full.step == 260 and resumed.outcomes == full.outcomes
@@ -76,7 +77,7 @@ def test_resume_drops_rows_after_the_checkpoint_and_keeps_old_columns(tmp_path):
     torch.set_num_threads(1)
     cfg = TrainConfig(agent="mst", scenario="overtake", steps=200, seed=0, log_every=40,
                       checkpoint_every=1, threads=1)
-    c = Trainer(cfg, AgentConfig(**TINY), tmp_path / "cut", progress=False).train(stop_after_episodes=2)
+    c = make_trainer(cfg, SACConfig(**TINY), tmp_path / "cut", progress=False).train(stop_after_episodes=2)
     path = tmp_path / "cut" / "progress.csv"
     rows = list(csv.DictReader(path.read_text().splitlines()))
     old_fields = [k for k in rows[0] if k != "latent_std"]
@@ -85,7 +86,7 @@ def test_resume_drops_rows_after_the_checkpoint_and_keeps_old_columns(tmp_path):
         w.writeheader()
         w.writerows(rows)
         w.writerow({**rows[-1], "step": str(c.step + 1)})  # logged after the checkpoint, before the kill
-    Trainer(cfg, AgentConfig(**TINY), tmp_path / "cut", resume=True, progress=False).train()
+    make_trainer(cfg, SACConfig(**TINY), tmp_path / "cut", resume=True, progress=False).train()
     lines = path.read_text().splitlines()
     header = next(csv.reader(lines))
     steps = [int(r["step"]) for r in csv.DictReader(lines)]
@@ -115,7 +116,7 @@ def test_existing_run_needs_resume_and_corrupt_checkpoint_is_refused(tmp_path):
 
 def test_nan_loss_stops_the_run_naming_step_and_loss(tmp_path):
     cfg = TrainConfig(agent="mst", scenario="overtake", steps=100, seed=0, checkpoint_every=1, threads=1)
-    trainer = Trainer(cfg, AgentConfig(**TINY), tmp_path / "nan", progress=False)
+    trainer = make_trainer(cfg, SACConfig(**TINY), tmp_path / "nan", progress=False)
     with torch.no_grad():
         next(trainer.agent.critic.parameters()).fill_(float("nan"))
     with pytest.raises(RuntimeError, match=r"agent step \d+.*loss_critic"):
@@ -160,7 +161,7 @@ def test_best_checkpoint_ignores_random_warm_up_episodes(tmp_path):
     untrained network as `best` (it did on SMARTS' left turn: 80% by luck, 0% at test)."""
     cfg = TrainConfig(agent="mst", scenario="overtake", steps=200, seed=0, log_every=40, checkpoint_every=1,
                       threads=1, overlap=False)
-    trainer = Trainer(cfg, AgentConfig(**{**TINY, "warmup_steps": 10_000}), tmp_path / "w", progress=False)
+    trainer = make_trainer(cfg, SACConfig(**{**TINY, "warmup_steps": 10_000}), tmp_path / "w", progress=False)
     c = trainer.train()
     assert c.episodes > 0 and c.policy_episodes == 0  # every episode began in the warm-up
     best = tmp_path / "w" / "checkpoints" / "best"

@@ -8,36 +8,18 @@ from __future__ import annotations
 import csv
 import json
 import math
-import subprocess
-import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 import numpy as np
 
 import scenerep
+from scenerep.envs.episode import EpisodeResult, Policy, StepRecord, run_episode
 from scenerep.envs.scenario_env import ScenarioEnv
-
-
-class Policy(Protocol):
-    """What evaluation needs from an agent."""
-
-    def reset(self) -> None: ...
-
-    def act(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray: ...
-
-
-@dataclass
-class EpisodeResult:
-    index: int
-    seed: int
-    outcome: str
-    steps: int
-    completion_time_s: float | None
-    episode_return: float
-    trajectory: str
-    wall_s: float
+from scenerep.files import git_commit
+from scenerep.registry import RULE_BASED_NEIGHBOURS, make_rule_based
+from scenerep.runs import flat_settings, load_run_policy, run_env_kwargs
+from scenerep.scene.outcome import outcome_rates
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -51,72 +33,41 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def git_commit() -> str | None:
-    """The commit of the scenerep source tree, if it is a git checkout."""
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
-        )
-        return out.stdout.strip() or None if out.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        return None
+def record_episode(env: ScenarioEnv, policy: Policy, index: int, traj_path: Path | None,
+                   frames: list | None = None) -> EpisodeResult:
+    """One evaluation episode of `policy`: its per-step trajectory log goes to `traj_path`,
+    and with `frames`, a rendered frame after the reset and after every step."""
+    rows: list[tuple] = []
 
-
-def run_episode(env: ScenarioEnv, policy: Policy, index: int, traj_path: Path | None,
-                frames: list | None = None) -> EpisodeResult:
-    """One episode of `policy`; writes its per-step trajectory log to `traj_path`."""
-    t0 = time.perf_counter()
-    obs, info = env.reset(seed=index)
-    policy.reset()
-    rows = []
-    total = 0.0
-    if frames is not None:
-        frames.append(env.render())
-    while True:
-        action = np.asarray(policy.act(obs, info), dtype=np.float32)
-        x, y, h = info["ego_pose"]
-        rows.append((info["sim_steps"], x, y, h, info["ego_speed"], float(action[0]), float(action[1])))
-        obs, r, terminated, truncated, info = env.step(action)
-        total += r
+    def on_step(step: StepRecord) -> None:
+        x, y, h = step.info["ego_pose"]
+        rows.append((step.info["sim_steps"], x, y, h, step.info["ego_speed"],
+                     float(step.action[0]), float(step.action[1])))
         if frames is not None:
             frames.append(env.render())
-        if terminated or truncated:
-            break
+
+    result = run_episode(env, policy, index, on_step=on_step,
+                         on_reset=(lambda obs, info: frames.append(env.render())) if frames is not None else None)
     if traj_path is not None:
         traj_path.parent.mkdir(parents=True, exist_ok=True)
         with open(traj_path, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["sim_step", "x", "y", "heading", "speed", "action_speed", "action_lane"])
             w.writerows(rows)
-    return EpisodeResult(
-        index=index,
-        seed=info["episode_seed"],
-        outcome=info["outcome"],
-        steps=info["sim_steps"],
-        completion_time_s=info.get("completion_time_s"),
-        episode_return=total,
-        trajectory=str(traj_path.name) if traj_path is not None else "",
-        wall_s=time.perf_counter() - t0,
-    )
+        result.trajectory = traj_path.name
+    return result
 
 
 def summarise(results: list[EpisodeResult], meta: dict[str, Any]) -> dict[str, Any]:
     """Rates over the episodes without a simulator error, with a Wilson interval."""
     ok = [r for r in results if r.outcome != "sim_error"]
     n = len(ok)
-
-    def rate(name: str) -> float:
-        return sum(r.outcome == name for r in ok) / n if n else 0.0
-
     succ = [r for r in ok if r.outcome == "success"]
     times = [r.completion_time_s for r in succ if r.completion_time_s is not None]
     return {
         **meta,
         "episodes": len(results),
-        "success_rate": rate("success"),
-        "collision_rate": rate("collision"),
-        "stagnation_rate": rate("timeout"),
-        "off_route_rate": rate("off_route"),
+        **outcome_rates([r.outcome for r in ok]),
         "sim_errors": len(results) - n,
         "success_ci95": list(wilson_interval(len(succ), n)),
         "completion_time_s": {"mean": float(np.mean(times)), "std": float(np.std(times))} if times else None,
@@ -166,7 +117,7 @@ def evaluate(
     for i in iterator:
         frames = [] if i < render else None
         traj = out / "trajectories" / f"episode_{i:04d}.csv" if out is not None else None
-        res = run_episode(env, policy, i, traj, frames)
+        res = record_episode(env, policy, i, traj, frames)
         results.append(res)
         if frames and out is not None:
             write_video(frames, out / "videos" / f"episode_{i:04d}_{res.outcome}.gif", fps=10)
@@ -187,6 +138,40 @@ def evaluate(
                             f"{r.episode_return:.3f}", f"trajectories/{r.trajectory}"])
         (out / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def evaluate_run(run: Path, checkpoint: str = "best", *, scenario: str | None = None, backend: str | None = None,
+                 split: str = "test", episodes: int = 50, seed: int = 0, out_dir: Path | None = None,
+                 render: int = 0, backend_overrides: dict | None = None, device: str = "auto",
+                 progress: bool = True) -> dict[str, Any]:
+    """Evaluate a training run's `best` or `last` checkpoint on the frame skip, state sizes,
+    raster frames and traffic settings it was trained with (`backend_overrides` changes
+    the latter); scenario and backend default to the run's. eval.json names the run."""
+    make_policy, agent_name, run_cfg = load_run_policy(Path(run), checkpoint, device)
+    env_kwargs = run_env_kwargs(run_cfg)
+    env_kwargs["backend_kwargs"].update(backend_overrides or {})
+    run_info = {"seed": run_cfg["train"]["seed"], "checkpoint": run_cfg["checkpoint"],
+                "settings": flat_settings(run_cfg)}
+    return evaluate(make_policy, scenario or run_cfg["env"]["scenario"], split, episodes, seed, out_dir,
+                    backend or run_cfg["env"]["backend"], render, agent_name, env_kwargs, progress, run_info)
+
+
+def evaluate_rule_based(agent: str, scenario: str = "left_turn", *, backend: str = "highway", split: str = "test",
+                        episodes: int = 50, seed: int = 0, out_dir: Path | None = None, render: int = 0,
+                        frame_skip: int = 1, backend_kwargs: dict | None = None, n_neighbours: int | None = None,
+                        progress: bool = True) -> dict[str, Any]:
+    """Evaluate rule-based driver `agent` (rdm, careful); it observes `n_neighbours`
+    neighbours (default: the driver's own, `RULE_BASED_NEIGHBOURS`)."""
+    env_kwargs: dict[str, Any] = {"frame_skip": frame_skip, "backend_kwargs": dict(backend_kwargs or {})}
+    n = n_neighbours if n_neighbours is not None else RULE_BASED_NEIGHBOURS.get(agent)
+    if n is not None:
+        env_kwargs["state"] = {"n_neighbours": n}
+
+    def make_policy(env: ScenarioEnv) -> Policy:
+        return make_rule_based(agent, env)
+
+    return evaluate(make_policy, scenario, split, episodes, seed, out_dir, backend, render, agent, env_kwargs,
+                    progress)
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:

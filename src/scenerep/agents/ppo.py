@@ -1,10 +1,10 @@
 """PPO baseline (Schulman et al. 2017, clipped surrogate) with the SAC agent's hybrid action.
 
-The action is the same 2-D tanh-squashed Gaussian as `SceneRepAgent` (a = tanh(u),
+The action is the same 2-D tanh-squashed Gaussian as `SACAgent` (a = tanh(u),
 u ~ N(mean, std), in [-1, 1]^2: dim 0 target speed, dim 1 lane-change bins; the env
-maps it). The policy head is `GaussianActor`; the rollout stores the PRE-tanh sample u
-so the log-prob of a stored action is recomputed exactly from u (`log_prob`), never
-through atanh of a saturated +-1.
+maps it). The policy head is `GaussianActor`; the rollout (`scenerep.data.rollout`) stores
+the PRE-tanh sample u so the log-prob of a stored action is recomputed exactly from u
+(`GaussianActor.log_prob`), never through atanh of a saturated +-1.
 
 Architecture: ONE encoder `encoder(obs_dict_of_tensors) -> [B, D]` shared by the policy
 head (GaussianActor) and the value head (MLP), trained by the single combined loss
@@ -19,7 +19,7 @@ PPO: one CNN, both heads on its features). Choices, stated:
   `normalize_advantages`.
 * L_value = mean((V(s) - R)^2), UNCLIPPED MSE against the GAE returns R = A + V_old.
 * H = entropy of the SQUASHED policy, estimated per sample as -log pi(tanh(u')) with a
-  fresh reparameterised u' ~ N(mean, std) of the CURRENT policy (`squashed_entropy`).
+  fresh reparameterised u' ~ N(mean, std) of the CURRENT policy (`heads.squashed_entropy`).
   The tanh-Gaussian's entropy has no closed form (H(u) + E[log(1 - tanh(u)^2)]). The
   pre-tanh Gaussian's entropy, sum_j (log std_j + 0.5 log(2 pi e)), was tried first: it
   rewards a larger std without bound, and on `overtake` the std grew every update into
@@ -41,15 +41,13 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from scenerep.agents.sac import NonFiniteLossError
-from scenerep.models.heads import GaussianActor
-from scenerep.training.config import DictConfig
-
-ACTION_DIM = 2
-_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+from scenerep.agents.common import NonFiniteLossError
+from scenerep.config import DictConfig
+from scenerep.data.rollout import RolloutBatch, RolloutBuffer
+from scenerep.envs.action import ACTION_DIM
+from scenerep.models.heads import GaussianActor, squashed_entropy, tanh_gaussian_log_prob
 
 
 @dataclass
@@ -100,106 +98,7 @@ class PPOConfig(DictConfig):
             raise ValueError(f"clip must be in (0, 1), got {self.clip}")
 
 
-# ---------------------------------------------------------------------- advantages
-def compute_gae(
-    rewards_T: np.ndarray,
-    values_T: np.ndarray,
-    terminated_T: np.ndarray,
-    truncated_T: np.ndarray,
-    last_value: float,
-    gamma: float,
-    lam: float,
-    next_values_T: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Generalised advantage estimation over one rollout; returns (advantages_T, returns_T).
-
-    With V'_t the value of the observation that followed step t,
-
-        V'_t    = 0                     if terminated_t      (true end: no bootstrap)
-                = next_values_T[t]      elif truncated_t     (time limit: value of the
-                                                              truncated step's final obs)
-                = values_T[t + 1]       elif t < T - 1
-                = last_value            (t = T - 1: value of the obs after the rollout)
-        delta_t = r_t + gamma V'_t - V(s_t)
-        A_t     = delta_t + gamma lam (1 - done_t) A_{t+1},  done_t = terminated_t or truncated_t
-        R_t     = A_t + V(s_t)
-
-    so the recursion never crosses an episode boundary. `next_values_T` is only read at
-    truncated (and not terminated) steps and is required when there is one.
-    """
-    r = np.asarray(rewards_T, dtype=np.float64)
-    v = np.asarray(values_T, dtype=np.float64)
-    term = np.asarray(terminated_T, dtype=bool)
-    trunc = np.asarray(truncated_T, dtype=bool) & ~term
-    T = r.shape[0]
-    if not (r.shape == v.shape == term.shape == trunc.shape == (T,)):
-        raise ValueError(f"shapes differ: {r.shape}, {v.shape}, {term.shape}, {trunc.shape}")
-    v_next = np.empty(T, dtype=np.float64)
-    v_next[:-1] = v[1:]
-    v_next[-1] = float(last_value)
-    if trunc.any():
-        if next_values_T is None:
-            raise ValueError("a truncated step needs next_values_T (value of its final observation)")
-        nv = np.asarray(next_values_T, dtype=np.float64)
-        if nv.shape != (T,):
-            raise ValueError(f"next_values_T has shape {nv.shape}, expected {(T,)}")
-        v_next[trunc] = nv[trunc]
-    v_next[term] = 0.0
-    delta = r + gamma * v_next - v
-    carry = gamma * lam * ~(term | trunc)
-    adv = np.empty(T, dtype=np.float64)
-    running = 0.0
-    for t in range(T - 1, -1, -1):
-        running = delta[t] + carry[t] * running
-        adv[t] = running
-    return adv, adv + v
-
-
-# ---------------------------------------------------------------------- policy math
-def log_prob(actor: GaussianActor, latent_BD: Tensor, u_BA: Tensor) -> Tensor:
-    """log pi(a | h) of a = tanh(u) from the stored PRE-tanh sample u: [B, 1].
-
-    log N(u; mean, std) - sum_j log(1 - tanh(u_j)^2), the correction written stably as
-    2 (log 2 - u - softplus(-2u)) (the same formula as `GaussianActor.sample`).
-    """
-    mean_BA, log_std_BA = actor(latent_BD)
-    return _log_prob(mean_BA, log_std_BA, u_BA.to(mean_BA.dtype))
-
-
-def _log_prob(mean_BA: Tensor, log_std_BA: Tensor, u_BA: Tensor) -> Tensor:
-    z_BA = (u_BA - mean_BA) * torch.exp(-log_std_BA)
-    log_normal_BA = -0.5 * z_BA.pow(2) - log_std_BA - _HALF_LOG_2PI
-    log_tanh_jac_BA = 2.0 * (math.log(2.0) - u_BA - F.softplus(-2.0 * u_BA))
-    return (log_normal_BA - log_tanh_jac_BA).sum(-1, keepdim=True)
-
-
-def squashed_entropy(mean_BA: Tensor, log_std_BA: Tensor, generator: torch.Generator | None = None) -> Tensor:
-    """One-sample reparameterised estimate of the entropy of the SQUASHED policy,
-    -log pi(tanh(u)), u ~ N(mean, std): [B, 1]. Unlike the pre-tanh Gaussian's entropy it
-    falls when actions saturate at +-1, so the bonus cannot buy entropy by inflating std
-    (measured on `overtake`: with the Gaussian's entropy the std grew every update and the
-    policy ended in bang-bang actions that never passed the slow car)."""
-    eps_BA = torch.randn(mean_BA.shape, generator=generator, device=mean_BA.device, dtype=mean_BA.dtype)
-    u_BA = mean_BA + log_std_BA.exp() * eps_BA
-    return -_log_prob(mean_BA, log_std_BA, u_BA)
-
-
-def sample_action(
-    actor: GaussianActor, latent_BD: Tensor, generator: torch.Generator | None = None
-) -> tuple[Tensor, Tensor, Tensor]:
-    """(a_BA, u_BA, logp_B1): u ~ N(mean, std), a = tanh(u), the same draw as
-    `GaussianActor.sample` for the same generator state, plus the pre-tanh u.
-
-    logp is computed from u exactly as `log_prob` recomputes it in the update, so the
-    first-epoch ratio is 1 even where std is tiny next to |mean| (there the eps form of
-    `GaussianActor.sample` and the u form differ by float32 cancellation in u - mean).
-    """
-    mean_BA, log_std_BA = actor(latent_BD)
-    eps_BA = torch.randn(mean_BA.shape, generator=generator, device=mean_BA.device, dtype=mean_BA.dtype)
-    u_BA = mean_BA + log_std_BA.exp() * eps_BA
-    return torch.tanh(u_BA), u_BA, _log_prob(mean_BA, log_std_BA, u_BA)
-
-
+# ---------------------------------------------------------------------- policy loss
 def clipped_surrogate(
     logp_new_B: Tensor, logp_old_B: Tensor, adv_B: Tensor, clip: float
 ) -> tuple[Tensor, Tensor]:
@@ -207,162 +106,6 @@ def clipped_surrogate(
     ratio_B = torch.exp(logp_new_B - logp_old_B)
     surrogate_B = torch.minimum(ratio_B * adv_B, ratio_B.clamp(1.0 - clip, 1.0 + clip) * adv_B)
     return -surrogate_B.mean(), ratio_B
-
-
-# ---------------------------------------------------------------------- rollout storage
-class RolloutBatch(NamedTuple):
-    """One minibatch of a finished rollout, as torch tensors on the requested device."""
-
-    obs: dict[str, Tensor]  # key -> [B, ...]
-    u: Tensor  # [B, A] pre-tanh actions
-    action: Tensor  # [B, A] squashed actions
-    logp: Tensor  # [B] log-prob at collection
-    value: Tensor  # [B] V(s) at collection
-    advantage: Tensor  # [B] raw GAE advantages (normalised in the update)
-    ret: Tensor  # [B] GAE returns A + V
-
-
-class RolloutBuffer:
-    """Fixed-length on-policy storage (numpy, preallocated) for T steps of one environment.
-
-    Per step: dict observation (keys, shapes and dtypes of a gymnasium Dict space), the
-    pre-tanh u, the squashed action, log-prob, value, reward, terminated, truncated and,
-    at truncated steps, next_value = V(final observation of the truncated episode).
-    """
-
-    _TENSOR_FIELDS = ("u", "actions", "logp", "values", "advantages", "returns")
-
-    def __init__(
-        self,
-        obs_space: gym.spaces.Dict,
-        size: int,
-        gamma: float = 0.99,
-        gae_lambda: float = 0.95,
-        action_dim: int = ACTION_DIM,
-    ) -> None:
-        if size < 1:
-            raise ValueError(f"size must be >= 1, got {size}")
-        self.obs_space = obs_space
-        self.size = size
-        self.gamma = gamma
-        self.gae_lambda = gae_lambda
-        self.obs = {k: np.zeros((size, *sp.shape), dtype=sp.dtype) for k, sp in obs_space.spaces.items()}
-        self.u = np.zeros((size, action_dim), dtype=np.float32)
-        self.actions = np.zeros((size, action_dim), dtype=np.float32)
-        self.logp = np.zeros(size, dtype=np.float32)
-        self.values = np.zeros(size, dtype=np.float32)
-        self.rewards = np.zeros(size, dtype=np.float32)
-        self.terminated = np.zeros(size, dtype=bool)
-        self.truncated = np.zeros(size, dtype=bool)
-        self.next_values = np.zeros(size, dtype=np.float32)
-        self.advantages = np.zeros(size, dtype=np.float32)
-        self.returns = np.zeros(size, dtype=np.float32)
-        self.reset()
-
-    def reset(self) -> None:
-        """Empty the buffer (arrays are reused)."""
-        self.pos = 0
-        self.finished = False
-        self._cache: tuple[torch.device, dict[str, Any]] | None = None
-
-    @property
-    def full(self) -> bool:
-        return self.pos == self.size
-
-    def __len__(self) -> int:
-        return self.pos
-
-    def add(
-        self,
-        obs: Mapping[str, np.ndarray],
-        u: np.ndarray,
-        action: np.ndarray,
-        logp: float,
-        value: float,
-        reward: float,
-        terminated: bool,
-        truncated: bool,
-        next_value: float | None = None,
-    ) -> None:
-        """Store one step; `next_value` is required when truncated and not terminated."""
-        if self.full:
-            raise RuntimeError("rollout buffer is full; call finish/update then reset")
-        if truncated and not terminated and next_value is None:
-            raise ValueError("a truncated step needs next_value = V(final observation)")
-        i = self.pos
-        for k in self.obs:
-            self.obs[k][i] = obs[k]
-        self.u[i] = u
-        self.actions[i] = action
-        self.logp[i] = logp
-        self.values[i] = value
-        self.rewards[i] = reward
-        self.terminated[i] = terminated
-        self.truncated[i] = truncated
-        self.next_values[i] = 0.0 if next_value is None else next_value
-        self.pos += 1
-        self.finished = False
-        self._cache = None
-
-    def finish(self, last_value: float) -> tuple[np.ndarray, np.ndarray]:
-        """Compute GAE advantages and returns of the full rollout (see `compute_gae`).
-
-        `last_value` is V of the observation after the last step (ignored if it ended an episode).
-        """
-        if not self.full:
-            raise RuntimeError(f"rollout has {self.pos} of {self.size} steps")
-        adv, ret = compute_gae(
-            self.rewards,
-            self.values,
-            self.terminated,
-            self.truncated,
-            last_value,
-            self.gamma,
-            self.gae_lambda,
-            self.next_values,
-        )
-        self.advantages[:] = adv
-        self.returns[:] = ret
-        self.finished = True
-        self._cache = None
-        return self.advantages, self.returns
-
-    def _tensors(self, device: torch.device) -> dict[str, Any]:
-        if self._cache is None or self._cache[0] != device:
-            data: dict[str, Any] = {
-                f: torch.as_tensor(getattr(self, f), device=device) for f in self._TENSOR_FIELDS
-            }
-            data["obs"] = {k: torch.as_tensor(v, device=device) for k, v in self.obs.items()}
-            self._cache = (device, data)
-        return self._cache[1]
-
-    def minibatches(
-        self,
-        batch_size: int,
-        generator: torch.Generator | np.random.Generator | None = None,
-        device: str | torch.device = "cpu",
-    ) -> Iterator[RolloutBatch]:
-        """One shuffled pass over the finished rollout; the last batch may be smaller."""
-        if not self.finished:
-            raise RuntimeError("call finish(last_value) before iterating minibatches")
-        device = torch.device(device)
-        if isinstance(generator, np.random.Generator):
-            perm = torch.as_tensor(generator.permutation(self.size), device=device)
-        else:
-            gen_device = generator.device if generator is not None else torch.device("cpu")
-            perm = torch.randperm(self.size, generator=generator, device=gen_device).to(device)
-        data = self._tensors(device)
-        for start in range(0, self.size, batch_size):
-            idx = perm[start : start + batch_size]
-            yield RolloutBatch(
-                obs={k: v[idx] for k, v in data["obs"].items()},
-                u=data["u"][idx],
-                action=data["actions"][idx],
-                logp=data["logp"][idx],
-                value=data["values"][idx],
-                advantage=data["advantages"][idx],
-                ret=data["returns"][idx],
-            )
 
 
 # ---------------------------------------------------------------------- agent
@@ -459,7 +202,7 @@ class PPOAgent:
         if deterministic:
             a_BA = self.actor.deterministic(h_BD)
         else:
-            a_BA = sample_action(self.actor, h_BD, self.generator)[0]
+            a_BA = self.actor.sample_pre_tanh(h_BD, self.generator)[0]
         a = a_BA.float().cpu().numpy().astype(np.float32)
         return a if batched else a[0]
 
@@ -471,7 +214,7 @@ class PPOAgent:
         """
         obs_t, batched = self._obs_tensors(obs)
         h_BD = self.encoder(obs_t)
-        a_BA, u_BA, logp_B1 = sample_action(self.actor, h_BD, self.generator)
+        a_BA, u_BA, logp_B1 = self.actor.sample_pre_tanh(h_BD, self.generator)
         v_B = self._value(h_BD)
         a, u = (x.float().cpu().numpy().astype(np.float32) for x in (a_BA, u_BA))
         logp, v = logp_B1[:, 0].float().cpu().numpy(), v_B.cpu().numpy()
@@ -495,7 +238,7 @@ class PPOAgent:
         cfg = self.config
         h_BD = self.encoder(batch.obs)
         mean_BA, log_std_BA = self.actor(h_BD)
-        logp_B = _log_prob(mean_BA, log_std_BA, batch.u.to(mean_BA.dtype))[:, 0]
+        logp_B = tanh_gaussian_log_prob(mean_BA, log_std_BA, batch.u.to(mean_BA.dtype))[:, 0]
         adv_B = (batch.advantage - adv_mean) / adv_std
         loss_policy, ratio_B = clipped_surrogate(logp_B, batch.logp, adv_B, cfg.clip)
         loss_value = (self._value(h_BD) - batch.ret).pow(2).mean()
@@ -579,16 +322,4 @@ def explained_variance(values_T: np.ndarray, returns_T: np.ndarray) -> float:
     return float(1.0 - (r - np.asarray(values_T, dtype=np.float64)).var() / var_r)
 
 
-__all__ = [
-    "PPOAgent",
-    "PPOConfig",
-    "PPOLosses",
-    "RolloutBatch",
-    "RolloutBuffer",
-    "clipped_surrogate",
-    "compute_gae",
-    "explained_variance",
-    "squashed_entropy",
-    "log_prob",
-    "sample_action",
-]
+__all__ = ["PPOAgent", "PPOConfig", "PPOLosses", "clipped_surrogate", "explained_variance"]

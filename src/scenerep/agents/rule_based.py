@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scenerep.backends.base import Mission
 from scenerep.envs.action import LANE_KEEP, LANE_LEFT, LANE_RIGHT, V_MAX, encode_action
 from scenerep.scene.lane_graph import LaneGraph
 from scenerep.scene.spaces import CANDIDATE_ROUTES, MOTION_HISTORY, MOTION_MASK, ROUTE_MASK
+from scenerep.scene.world import Mission
 
 
 @dataclass(frozen=True)

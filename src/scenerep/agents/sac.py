@@ -28,45 +28,128 @@ import contextlib
 import copy
 import math
 from collections.abc import Iterator, Mapping
-from dataclasses import replace
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-import gymnasium as gym
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from scenerep.models.cnn import ConvEncoder
+from scenerep.agents.augment import random_rotation
+from scenerep.agents.common import NonFiniteLossError
+from scenerep.config import DictConfig
+from scenerep.data.replay import ReplayBatch
+from scenerep.envs.action import ACTION_DIM
 from scenerep.models.heads import DoubleQHead, GaussianActor
-from scenerep.models.mst import MultiStageTransformer
-from scenerep.models.recurrent import RecurrentSceneEncoder
 from scenerep.models.slt import SequentialLatentTransformer
-from scenerep.scene.spaces import BEV, CANDIDATE_ROUTES, MOTION_HISTORY, OBS_KEYS, StateConfig
-from scenerep.training.augment import random_rotation, random_shift
-from scenerep.training.config import AgentConfig
-from scenerep.training.replay import ReplayBatch
+from scenerep.scene.spaces import OBS_KEYS
 
-ACTION_DIM = 2
+SLT_TARGETS = ("online", "momentum")
+"""Sources of the SLT's targets (`SACConfig.slt_target`)."""
 
-#: Paper variants (Table V ablations) and the SAC baselines: which parts an agent has.
-#: `encoder`: "mst" (Section III-B), "lstm" (baseline 2, `models.recurrent`) or "cnn"
-#: (DrQ, baseline 1, on raster frames; `models.cnn`, random-shift augmentation).
-PRESETS: dict[str, dict[str, Any]] = {
-    "scenerep": dict(encoder="mst", use_slt=True, use_routes=True, use_ego_routes=True),
-    "mst": dict(encoder="mst", use_slt=False, use_routes=True, use_ego_routes=True),
-    "mst-no-ego-routes": dict(encoder="mst", use_slt=False, use_routes=True, use_ego_routes=False),
-    "mst-no-routes": dict(encoder="mst", use_slt=False, use_routes=False, use_ego_routes=False),
-    "slt-no-routes": dict(encoder="mst", use_slt=True, use_routes=False, use_ego_routes=False),
-    "sac-lstm": dict(encoder="lstm", use_slt=False),
-    "drq": dict(encoder="cnn", use_slt=False),
-}
 
-#: Settings where a baseline's own paper differs from Table II (`original-code.md`);
-#: applied as the defaults of that agent, still overridable on the CLI.
-PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
-    "sac-lstm": dict(augment=False),  # plain SAC: upsilon is part of the Scene-Rep method
-    "drq": dict(augment=False, batch_size=128, tau=0.01, init_alpha=0.1, lr=1e-4),
-}
+@dataclass
+class SACConfig(DictConfig):
+    """The SAC family's settings (scenerep, its ablations, sac-lstm, drq): encoder, heads,
+    SLT and optimisation, with Table II's values as defaults. Field names match the CLI
+    flags (`--lr` -> `lr`); where the paper is silent the field says where its default
+    comes from (authors' code or ours)."""
+
+    # --- MST encoder (Section III-B) ---
+    width: int = 64
+    """Token / latent width d of the MST (authors used 128; 64 is our speed default)."""
+    heads: int = 2
+    """Attention heads in every MST level and in the SLT transition model."""
+    type_embedding_dim: int = 16
+    """Width of the learned ego/neighbour type embedding concatenated to route tokens."""
+    pos_scale: float = 20.0
+    """Positions (m) are divided by this inside the MST."""
+    speed_scale: float = 10.0
+    """Velocities (m/s) are divided by this inside the MST (Table II V_max = 10 m/s)."""
+    # --- SAC heads (Section III-C) ---
+    critic_hidden: tuple[int, ...] = (128, 32)
+    """Hidden sizes of each Q head after [latent, action embedding] (authors: 128, 32)."""
+    actor_hidden: tuple[int, ...] = (128, 32)
+    """Hidden sizes of the actor MLP on the latent (authors: 128, 32)."""
+    log_std_min: float = -20.0
+    """Lower clip of the actor's log standard deviation."""
+    log_std_max: float = 2.0
+    """Upper clip of the actor's log standard deviation."""
+    # --- SAC optimisation (Algorithm 1, Table II) ---
+    lr: float = 1e-4
+    """Adam learning rate of every optimiser (critic, actor, alpha; the SLT's times `slt_lr_scale`)."""
+    gamma: float = 0.99
+    """Discount rate gamma."""
+    tau: float = 0.005
+    """Polyak averaging weight lambda for the target encoder and target Q heads."""
+    init_alpha: float = 1.0
+    """Initial entropy temperature alpha_0."""
+    target_entropy: float = -2.0
+    """Target policy entropy for the alpha auto-tune (-|A|)."""
+    grad_clip: float = 5.0
+    """Gradient-norm clip applied per optimiser (authors' value)."""
+    # --- SLT (Section III-D) ---
+    slt_horizon: int = 3
+    """T_G = T_f: future steps predicted by the sequential latent transformer."""
+    slt_projector_hidden: int = 128
+    """Hidden width of the projector MLP Theta (authors: 2 x width)."""
+    slt_projector_batchnorm: bool = False
+    """BatchNorm after both layers of Theta (SimSiam's projector; not in the paper): removes
+    the direction all targets share, so the cosine loss is not near -1 by default."""
+    slt_target: str = "online"
+    """Where the SLT targets z come from: `online` (the paper and the authors' code: the
+    online encoder and projector on view 2, gradient stopped) or `momentum` (SPR / BYOL:
+    the Polyak-averaged target encoder and an averaged copy of the projector), a standard
+    guard against targets that collapse onto one direction."""
+    slt_lr_scale: float = 1.0
+    """The SLT optimiser's learning rate as a multiple of `lr` (1: the paper's one rate for
+    all). Its Adam steps move the shared encoder as far as the critic's do, whatever the
+    loss's size; a smaller scale weakens the auxiliary task's pull on the encoder."""
+    augment: bool = True
+    """Apply upsilon to the critic's states too (Algorithm 1 augments s_t..s_{t+T_f} first)."""
+    augment_max_angle: float = math.pi / 2
+    """Random rotation upsilon about the ego is uniform in [-this, +this] radians."""
+    # --- replay and schedule (Table II) ---
+    batch_size: int = 32
+    """Minibatch size N_B of every update."""
+    buffer_size: int = 20_000
+    """Replay capacity N_buffer, in stored observations."""
+    warmup_steps: int = 5_000
+    """N_init: uniformly random actions before learning starts."""
+    # --- baselines (SAC-LSTM, DrQ) ---
+    lstm_hidden: int = 256
+    """sac-lstm: LSTM hidden size over each vehicle's history (authors' SAC baseline: 256)."""
+    image_pad: int = 4
+    """drq: random-shift augmentation pad in pixels (DrQ's value)."""
+    drq_views: int = 2
+    """drq: augmented views K = M averaged in the TD target and the critic loss."""
+    cnn_channels: tuple[int, ...] = (16, 64, 128, 256)
+    """drq: channels of the 4 conv layers (strides 2, 2, 2, 1; authors' baseline 16/64/128/256)."""
+    # --- speed ---
+    bf16_autocast: bool = False
+    """Run encoder and heads under CPU bfloat16 autocast (AMX); losses stay float32."""
+
+    def __post_init__(self) -> None:
+        if self.width % self.heads != 0:
+            raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
+        if self.slt_horizon < 0:
+            raise ValueError(f"slt_horizon must be >= 0, got {self.slt_horizon}")
+        if self.slt_projector_batchnorm and self.batch_size * max(self.slt_horizon, 1) < 2:
+            raise ValueError("slt_projector_batchnorm needs batch_size x slt_horizon >= 2 rows for batch statistics")
+        if self.slt_target not in SLT_TARGETS:
+            raise ValueError(f"unknown slt_target {self.slt_target!r}; valid: {', '.join(SLT_TARGETS)}")
+        if not self.slt_lr_scale > 0:
+            raise ValueError(f"slt_lr_scale must be > 0, got {self.slt_lr_scale}")
+        if self.image_pad < 0:
+            raise ValueError(f"image_pad must be >= 0, got {self.image_pad}")
+        for name in ("batch_size", "buffer_size", "width", "heads", "lstm_hidden", "drq_views"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.critic_hidden = tuple(self.critic_hidden)
+        self.actor_hidden = tuple(self.actor_hidden)
+        self.cnn_channels = tuple(self.cnn_channels)
+        if len(self.cnn_channels) != 4 or min(self.cnn_channels) < 1:
+            raise ValueError(f"cnn_channels must be 4 positive channel counts, got {self.cnn_channels}")
 
 
 class UpdateLosses(NamedTuple):
@@ -77,22 +160,6 @@ class UpdateLosses(NamedTuple):
     alpha: Tensor
     slt: Tensor | None
     stats: dict[str, Tensor]
-
-
-class NonFiniteLossError(FloatingPointError):
-    """A loss came out NaN or infinite; `loss_name` says which."""
-
-    def __init__(self, loss_name: str, value: float) -> None:
-        super().__init__(f"non-finite {loss_name}: {value}")
-        self.loss_name = loss_name
-        self.value = value
-
-
-def state_config_from_space(obs_space: gym.spaces.Dict) -> StateConfig:
-    """Recover the sizes of a `StateConfig` from an observation space's shapes."""
-    n1, t_h, _ = obs_space[MOTION_HISTORY].shape
-    _, n_k, t_k, _ = obs_space[CANDIDATE_ROUTES].shape
-    return StateConfig(n_neighbours=n1 - 1, history_steps=t_h, num_routes=n_k, route_points=t_k)
 
 
 def latent_spread(h_BD: Tensor) -> Tensor:
@@ -113,66 +180,49 @@ def _polyak_(target: nn.Module, online: nn.Module, tau: float) -> None:
     torch._foreach_add_(t_params, o_params, alpha=tau)
 
 
-class SceneRepAgent:
-    """Encoder, target encoder, double Q (+ targets), actor, log alpha and optional SLT."""
+class SACAgent:
+    """SAC on a given scene encoder Phi: target encoder, double Q (+ targets), actor, log
+    alpha and, with `use_slt`, the sequential latent transformer on the same encoder.
+
+    The encoder is any module mapping an observation dict of tensors to a [B, width]
+    latent (the MST, the LSTM baseline's encoder, a CNN; like SB3's features extractor).
+    The heads draw their initial weights from torch's global generator: build the encoder
+    and the agent inside one `agents.common.seeded_init(seed)`, as `scenerep.registry`
+    does, for weights that depend on the seed alone. `preset` is the agent's name, saved
+    in its state and checked on load.
+    """
+
+    #: The observation keys the encoder reads (the vector scene state).
+    obs_keys: tuple[str, ...] = OBS_KEYS
 
     def __init__(
         self,
-        state_cfg: StateConfig,
-        config: AgentConfig | None = None,
+        encoder: nn.Module,
+        config: SACConfig | None = None,
         *,
-        preset: str = "scenerep",
+        use_slt: bool = False,
+        preset: str = "sac",
         device: str | torch.device = "cpu",
         seed: int = 0,
-        image_channels: int | None = None,
     ) -> None:
-        if preset not in PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
-        if PRESETS[preset]["encoder"] == "cnn" and not image_channels:
-            raise ValueError(f"agent {preset!r} sees raster frames: the env needs `raster` set "
-                             f"(observation key {BEV!r}), and image_channels its channel count")
         self.preset = preset
-        self.config = cfg = config or AgentConfig()
-        self.state_cfg = state_cfg
+        self.config = cfg = config or SACConfig()
         self.device = torch.device(device)
-        flags = PRESETS[preset]
-        self.use_slt = flags["use_slt"] and cfg.slt_horizon >= 1
+        self.use_slt = use_slt and cfg.slt_horizon >= 1
         self.num_updates = 0
-
-        self.image = flags["encoder"] == "cnn"
-        self.obs_keys: tuple[str, ...] = (BEV,) if self.image else OBS_KEYS
-        with torch.random.fork_rng(devices=[]):  # seeded init without touching global RNG
-            torch.manual_seed(seed)
-            self.encoder: nn.Module
-            if flags["encoder"] == "mst":
-                self.encoder = MultiStageTransformer(
-                    state_cfg,
-                    width=cfg.width,
-                    heads=cfg.heads,
-                    use_routes=flags["use_routes"],
-                    use_ego_routes=flags["use_ego_routes"],
-                    type_embedding_dim=cfg.type_embedding_dim,
-                    pos_scale=cfg.pos_scale,
-                    speed_scale=cfg.speed_scale,
-                )
-            elif flags["encoder"] == "lstm":
-                self.encoder = RecurrentSceneEncoder(state_cfg, width=cfg.width, hidden=cfg.lstm_hidden,
-                                                     pos_scale=cfg.pos_scale, speed_scale=cfg.speed_scale)
-            else:
-                self.encoder = ConvEncoder(int(image_channels), width=cfg.width, channels=cfg.cnn_channels)
-            self.encoder.to(self.device)
-            self.critic = DoubleQHead(cfg.width, ACTION_DIM, cfg.critic_hidden).to(self.device)
-            self.actor = GaussianActor(
-                cfg.width, ACTION_DIM, cfg.actor_hidden, cfg.log_std_min, cfg.log_std_max
+        self.encoder = encoder.to(self.device)
+        self.critic = DoubleQHead(cfg.width, ACTION_DIM, cfg.critic_hidden).to(self.device)
+        self.actor = GaussianActor(
+            cfg.width, ACTION_DIM, cfg.actor_hidden, cfg.log_std_min, cfg.log_std_max
+        ).to(self.device)
+        self.slt = (
+            SequentialLatentTransformer(
+                cfg.width, ACTION_DIM, cfg.slt_horizon, cfg.heads, cfg.slt_projector_hidden,
+                cfg.slt_projector_batchnorm,
             ).to(self.device)
-            self.slt = (
-                SequentialLatentTransformer(
-                    cfg.width, ACTION_DIM, cfg.slt_horizon, cfg.heads, cfg.slt_projector_hidden,
-                    cfg.slt_projector_batchnorm,
-                ).to(self.device)
-                if self.use_slt
-                else None
-            )
+            if self.use_slt
+            else None
+        )
         self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         # SLT targets from the target encoder and a momentum projector (SPR), if chosen.
@@ -262,10 +312,41 @@ class SceneRepAgent:
             view2, _ = random_rotation(future, cfg.augment_max_angle, generator=self.generator)
         return view1, view2
 
+    # ---- the named losses (also DrQ's: `agents.drq`) ---------------------------------
+    def soft_target_value(self, h_next: Tensor, h_bar_next: Tensor, alpha: Tensor) -> Tensor:
+        """Eq. 10's soft value of s_{t+1}: min_i Q_bar_i(h_bar_{t+1}, a') - alpha log pi(a'|h_{t+1}),
+        a' ~ pi(.|h_{t+1}): [B, 1]. Call without gradient."""
+        a_next, logp_next = self.actor.sample(h_next, self.generator)
+        q_bar_next = self.target_critic(h_bar_next, a_next).min(0).values
+        return q_bar_next - alpha * logp_next
+
+    def td_target(self, batch: ReplayBatch, soft_value_B1: Tensor) -> Tensor:
+        """y = r + gamma (1 - done) V_soft(s_{t+1}): [B, 1]."""
+        return batch.reward[:, None] + self.config.gamma * (1.0 - batch.done[:, None]) * soft_value_B1
+
+    @staticmethod
+    def critic_loss(q_2B1: Tensor, td_target_B1: Tensor) -> Tensor:
+        """Eq. 9: L_c(theta_1) + L_c(theta_2), each the mean squared TD error."""
+        return ((q_2B1 - td_target_B1) ** 2).mean(dim=(1, 2)).sum()
+
+    def actor_and_temperature_losses(self, h_BD: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(L_a, J(alpha), log pi): Eq. 11 on sg(h), so the actor never moves the encoder,
+        with a ~ pi(.|h) and the current Q heads; and J(alpha) = E[-alpha (log pi + H_target)]."""
+        h_sg = h_BD.detach()
+        a_pi, logp_pi = self.actor.sample(h_sg, self.generator)
+        q_pi = self.critic(h_sg, a_pi).min(0).values
+        loss_actor = (alpha * logp_pi - q_pi).mean()
+        loss_alpha = -(self.log_alpha.exp() * (logp_pi.detach() + self.config.target_entropy)).mean()
+        return loss_actor, loss_alpha, logp_pi
+
+    @staticmethod
+    def statistics(alpha: Tensor, logp_pi: Tensor, q: Tensor, h_BD: Tensor) -> dict[str, Tensor]:
+        """Logged beside the losses: alpha, the policy's entropy, mean Q and `latent_spread`."""
+        return {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q.detach().mean(),
+                "latent_std": latent_spread(h_BD)}
+
     def compute_losses(self, batch: ReplayBatch) -> UpdateLosses:
         """All losses of one update at the current parameters, from one encoding."""
-        if self.image:
-            return self._drq_losses(batch)
         cfg = self.config
         Tf = cfg.slt_horizon if self.slt is not None else 0
         alpha = self.log_alpha.exp().detach()
@@ -285,23 +366,12 @@ class SceneRepAgent:
                 target_encoder = self.target_encoder if self.target_projector is not None else self.encoder
                 h_prime = target_encoder(view2) if view2 is not None else None  # SLT targets [B, Tf, D]
 
-            # ---- critic, Eq. 9-10 --------------------------------------------------------
+            # ---- critic (Eq. 9-10), actor on sg(h_t) (Eq. 11), temperature --------------
             with torch.no_grad():
-                a_next, logp_next = self.actor.sample(h_next, self.generator)  # a' ~ pi(.|h_{t+1})
-                q_bar_next = self.target_critic(h_bar_next, a_next).min(0).values  # min_i Q_bar_i
-                y_q = q_bar_next - alpha * logp_next  # Eq. 10
-                td_target = batch.reward[:, None] + cfg.gamma * (1.0 - batch.done[:, None]) * y_q
+                td_target = self.td_target(batch, self.soft_target_value(h_next, h_bar_next, alpha))
             q_2B1 = self.critic(h_t, batch.action)
-            loss_critic = ((q_2B1 - td_target) ** 2).mean(dim=(1, 2)).sum()  # L_c(th1) + L_c(th2)
-
-            # ---- actor, Eq. 11, on sg(h_t) -------------------------------------------------
-            h_sg = h_t.detach()
-            a_pi, logp_pi = self.actor.sample(h_sg, self.generator)
-            q_pi = self.critic(h_sg, a_pi).min(0).values
-            loss_actor = (alpha * logp_pi - q_pi).mean()
-
-            # ---- temperature: J(alpha) = E[-alpha (log pi + H_target)] --------------------
-            loss_alpha = -(self.log_alpha.exp() * (logp_pi.detach() + cfg.target_entropy)).mean()
+            loss_critic = self.critic_loss(q_2B1, td_target)
+            loss_actor, loss_alpha, logp_pi = self.actor_and_temperature_losses(h_t, alpha)
 
             # ---- SLT, Eq. 12-14 ------------------------------------------------------------
             loss_slt = None
@@ -315,44 +385,10 @@ class SceneRepAgent:
                     return_spread=True,
                     target_projector=self.target_projector,
                 )
-        stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2B1.detach().mean(),
-                 "latent_std": latent_spread(h_t)}
+        stats = self.statistics(alpha, logp_pi, q_2B1, h_t)
         if self.slt is not None:
             stats["slt_z_std"] = z_spread
         return UpdateLosses(loss_critic, loss_actor, loss_alpha, loss_slt, stats)
-
-    def _drq_losses(self, batch: ReplayBatch) -> UpdateLosses:
-        """DrQ (Kostrikov et al. 2021): critic loss averaged over M random-shift views of
-        s_t, TD target averaged over K views of s_{t+1} (K = M = `drq_views`); the actor
-        and temperature see the first view's latent with gradient stopped."""
-        cfg = self.config
-        K = cfg.drq_views
-        alpha = self.log_alpha.exp().detach()
-        B = batch.action.shape[0]
-
-        def views(img: Tensor) -> Tensor:
-            return torch.cat([random_shift(img, cfg.image_pad, generator=self.generator) for _ in range(K)])
-
-        with self._autocast():
-            h_t = self.encoder({BEV: views(batch.obs[BEV])})  # [K B, D]
-            with torch.no_grad():
-                img_next = views(batch.next_obs[BEV])
-                h_next = self.encoder({BEV: img_next})
-                h_bar_next = self.target_encoder({BEV: img_next})
-                a_next, logp_next = self.actor.sample(h_next, self.generator)
-                y_q = self.target_critic(h_bar_next, a_next).min(0).values - alpha * logp_next  # [K B, 1]
-                y_q = y_q.view(K, B, 1).mean(0)  # average over the K target views
-                td_target = batch.reward[:, None] + cfg.gamma * (1.0 - batch.done[:, None]) * y_q
-            q_2X1 = self.critic(h_t, batch.action.repeat(K, 1))
-            loss_critic = ((q_2X1 - td_target.repeat(K, 1)) ** 2).mean(dim=(1, 2)).sum()
-            h_sg = h_t[:B].detach()
-            a_pi, logp_pi = self.actor.sample(h_sg, self.generator)
-            q_pi = self.critic(h_sg, a_pi).min(0).values
-            loss_actor = (alpha * logp_pi - q_pi).mean()
-            loss_alpha = -(self.log_alpha.exp() * (logp_pi.detach() + cfg.target_entropy)).mean()
-        stats = {"alpha": alpha, "entropy": -logp_pi.detach().mean(), "q_mean": q_2X1.detach().mean(),
-                 "latent_std": latent_spread(h_t[:B])}
-        return UpdateLosses(loss_critic, loss_actor, loss_alpha, None, stats)
 
     def update(self, batch: ReplayBatch) -> dict[str, float]:
         """One gradient step of every optimiser; returns named losses and statistics.
@@ -442,22 +478,3 @@ class SceneRepAgent:
                     seen.add(id(p))
                     yield p
         yield self.log_alpha
-
-
-def make_agent(
-    preset: str,
-    obs_space: gym.spaces.Dict | StateConfig,
-    config: AgentConfig | None = None,
-    device: str | torch.device = "cpu",
-    seed: int = 0,
-    image_channels: int | None = None,
-) -> SceneRepAgent:
-    """Build one of `PRESETS` for an observation space (or its `StateConfig`; image
-    agents then need `image_channels`)."""
-    if isinstance(obs_space, StateConfig):
-        state_cfg, channels = obs_space, image_channels
-    else:
-        state_cfg = state_config_from_space(obs_space)
-        channels = obs_space[BEV].shape[0] if BEV in obs_space.spaces else image_channels
-    config = replace(config) if config is not None else AgentConfig()
-    return SceneRepAgent(state_cfg, config, preset=preset, device=device, seed=seed, image_channels=channels)

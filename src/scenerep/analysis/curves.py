@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
+
+from scenerep.runs import run_settings
 
 RATES = ("success_rate", "collision_rate", "stagnation_rate")
 
@@ -19,28 +20,6 @@ def read_progress(run: Path) -> dict[str, list[float]]:
     if not rows:
         raise ValueError(f"{path} has no rows yet")
     return {k: [float(r[k]) if r[k] not in ("", None) else float("nan") for r in rows] for k in rows[0]}
-
-
-_LABEL_SECTIONS = ("train", "agent")
-_LABEL_SKIP = {"out", "device", "threads", "resume", "log_every", "checkpoint_every"}
-
-
-def flat_settings(config: dict) -> dict[str, object]:
-    """A run config's scalar train and agent settings, flattened (not where it ran or wrote)."""
-    flat: dict[str, object] = {}
-    for section in _LABEL_SECTIONS:
-        for key, value in (config.get(section) or {}).items():
-            if key not in _LABEL_SKIP and isinstance(value, (int, float, str, bool)):
-                flat[key] = value
-    return flat
-
-
-def run_settings(run: Path) -> dict[str, object]:
-    """The run's scalar train and agent settings (flattened), from its config.json."""
-    cfg_path = Path(run) / "config.json"
-    if not cfg_path.exists():
-        return {}
-    return flat_settings(json.loads(cfg_path.read_text()))
 
 
 def differing_settings(settings: list[dict[str, object]]) -> list[str]:

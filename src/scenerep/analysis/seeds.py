@@ -15,7 +15,8 @@ import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
-from scenerep.analysis.curves import differing_settings, flat_settings, run_settings
+from scenerep.analysis.curves import differing_settings
+from scenerep.runs import flat_settings, run_settings
 
 RATES = ("success_rate", "collision_rate", "stagnation_rate")
 
@@ -39,8 +40,8 @@ def _with_defaults(settings: dict[str, object]) -> dict[str, object]:
         return settings
     from dataclasses import MISSING, fields
 
-    from scenerep.agents.registry import config_class
-    from scenerep.training.trainer import TrainConfig
+    from scenerep.registry import config_class
+    from scenerep.training.config import TrainConfig
 
     try:
         agent_cls = config_class(str(settings["agent"]))

@@ -1,0 +1,1 @@
+"""Speed and memory benchmarks (`scenerep bench ...`): ratios measured in one run."""

@@ -34,13 +34,14 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from scenerep.agents.registry import IMAGE_AGENTS, LEARNED, build_agent, default_config
+from scenerep.agents.sac import SACConfig
 from scenerep.bench.learner import MLPSAC, _flat, random_scene
+from scenerep.data.episodes import Episode, EpisodeDataset
+from scenerep.data.replay import ReplayBuffer
 from scenerep.envs.scenario_env import env_observation_space
+from scenerep.registry import IMAGE_AGENTS, LEARNED, build_agent, default_config
 from scenerep.scene.raster import RasterConfig
 from scenerep.scene.spaces import BEV, StateConfig
-from scenerep.training.config import AgentConfig
-from scenerep.training.replay import ReplayBuffer
 
 DEFAULT_AGENTS = ("scenerep", "mst", "sac-lstm", "drq", "ppo", "dt")
 MLP_BATCH = 32
@@ -103,7 +104,7 @@ class _Bench:
             self.times.append(dt)
 
 
-def _sac_bench(name: str, cfg: AgentConfig, space: gym.spaces.Dict, state_cfg: StateConfig, rows: int,
+def _sac_bench(name: str, cfg: SACConfig, space: gym.spaces.Dict, state_cfg: StateConfig, rows: int,
                rng: np.random.Generator, seed: int, buffers: dict) -> _Bench:
     agent = build_agent(name, space, cfg, "cpu", seed)
     horizon = cfg.slt_horizon if agent.use_slt else 0
@@ -154,8 +155,6 @@ def _ppo_bench(cfg, space: gym.spaces.Dict, rng: np.random.Generator, seed: int)
 
 def _dt_bench(cfg, space: gym.spaces.Dict, state_cfg: StateConfig, rows: int, rng: np.random.Generator,
               seed: int) -> _Bench:
-    from scenerep.training.dataset import Episode, EpisodeDataset
-
     agent = build_agent("dt", space, cfg, "cpu", seed)
     episodes, total = [], 0
     while total < rows:
@@ -226,7 +225,7 @@ def bench_baselines(
             benches.append(_sac_bench(name, default_config(name), space, state_cfg, rows, rng, seed, buffers))
 
     # The reference: plain MLP SAC on the flattened scene state, batch 32.
-    ref_cfg = AgentConfig()
+    ref_cfg = SACConfig()
     key = (tuple(scene_space.spaces), 0)
     if key not in buffers:
         buffers[key] = ReplayBuffer(scene_space, rows + rows // 10 + 10, future_horizon=0, seed=seed + 2)

@@ -21,7 +21,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from scenerep.agents.sac import make_agent
+from scenerep.agents.sac import SACConfig
+from scenerep.data.replay import ReplayBuffer
+from scenerep.registry import build_agent
 from scenerep.scene.spaces import (
     CANDIDATE_ROUTES,
     MOTION_HISTORY,
@@ -29,9 +31,8 @@ from scenerep.scene.spaces import (
     OBS_KEYS,
     ROUTE_MASK,
     StateConfig,
+    observation_space,
 )
-from scenerep.training.config import AgentConfig
-from scenerep.training.replay import ReplayBuffer
 
 
 def random_scene(
@@ -166,7 +167,7 @@ def bench_learner(
     json_path: str | Path | None = None,
     iters: int = 30,
     warmup: int = 5,
-    config: AgentConfig | None = None,
+    config: SACConfig | None = None,
     preset: str = "scenerep",
     fill: int = 2_000,
     seed: int = 0,
@@ -187,12 +188,12 @@ def bench_learner(
             return bench_learner(json_path, iters, warmup, config, preset, fill, seed)
         finally:
             torch.set_num_threads(previous)
-    cfg = config or AgentConfig()
+    cfg = config or SACConfig()
     state_cfg = StateConfig()
     rng = np.random.default_rng(seed)
     buffer = ReplayBuffer(state_cfg, capacity=cfg.buffer_size, future_horizon=cfg.slt_horizon, seed=seed)
     fill_replay(buffer, rng, min(fill, cfg.buffer_size - 2), state_cfg=state_cfg)
-    agent = make_agent(preset, state_cfg, cfg, seed=seed)
+    agent = build_agent(preset, observation_space(state_cfg), cfg, seed=seed)
 
     n = iters + warmup
     t0 = time.perf_counter()
@@ -247,9 +248,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--preset", default="scenerep")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads for this run")
     parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
-    parser.add_argument("--width", type=int, default=AgentConfig.width)
+    parser.add_argument("--width", type=int, default=SACConfig.width)
     args = parser.parse_args(argv)
-    cfg = AgentConfig(bf16_autocast=args.bf16, width=args.width)
+    cfg = SACConfig(bf16_autocast=args.bf16, width=args.width)
     bench_learner(args.json, args.iters, args.warmup, cfg, args.preset, threads=args.threads)
 
 

@@ -5,13 +5,15 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+ACTION_DIM = 2
+"""(target speed, lane change): the action's size, for every network and buffer that holds one."""
 V_MAX = 10.0  # m/s, Table II
 LANE_RIGHT, LANE_KEEP, LANE_LEFT = -1, 0, 1
 
 
 def action_space() -> gym.spaces.Box:
     """Box(-1, 1, (2,)): a[0] -> target speed, a[1] -> lane change by three equal bins."""
-    return gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    return gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
 
 
 def decode_action(action: np.ndarray, v_max: float = V_MAX) -> tuple[float, int]:
@@ -21,8 +23,8 @@ def decode_action(action: np.ndarray, v_max: float = V_MAX) -> tuple[float, int]
     a wrong shape, NaN, or values outside [-1, 1].
     """
     a = np.asarray(action, dtype=np.float64)
-    if a.shape != (2,):
-        raise ValueError(f"action must have shape (2,) = (speed, lane change), got {a.shape}")
+    if a.shape != (ACTION_DIM,):
+        raise ValueError(f"action must have shape ({ACTION_DIM},) = (speed, lane change), got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action contains NaN or inf: {a.tolist()}")
     if np.any(np.abs(a) > 1.0 + 1e-6):

@@ -1,4 +1,5 @@
-"""SAC heads on the MST latent (Section III-C, Fig. 4): double Q critic and Gaussian actor.
+"""SAC heads on the MST latent (Section III-C, Fig. 4): double Q critic and Gaussian actor,
+and the tanh-Gaussian policy math that SAC and PPO share (one log-probability).
 
 Sizes follow the authors' code: each Q head embeds the action (-> width), concatenates
 it with the latent and runs an MLP (128 -> 32 -> 1); the actor runs 128 -> 32 -> mean
@@ -13,6 +14,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class EnsembleLinear(nn.Module):
@@ -79,20 +82,62 @@ class GaussianActor(nn.Module):
     def sample(
         self, latent_BD: Tensor, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Reparameterised a = tanh(u), u ~ N(mean, std); returns (a_BA, log_prob_B1).
+        """Reparameterised a = tanh(u), u ~ N(mean, std); returns (a_BA, log_prob_B1) (SAC).
 
-        log pi(a|h) = log N(u; mean, std) - sum_j log(1 - tanh(u_j)^2), with the
-        correction written stably as 2 (log 2 - u - softplus(-2u)).
+        log pi(a|h) = log N(u; mean, std) - sum_j log(1 - tanh(u_j)^2), the Gaussian term
+        written with the noise eps = (u - mean) / std that drew u.
         """
         mean_BA, log_std_BA = self(latent_BD)
         std_BA = log_std_BA.exp()
         eps_BA = torch.randn(mean_BA.shape, generator=generator, device=mean_BA.device, dtype=mean_BA.dtype)
         u_BA = mean_BA + std_BA * eps_BA
-        log_normal_BA = -0.5 * eps_BA.pow(2) - log_std_BA - 0.5 * math.log(2 * math.pi)
-        log_tanh_jac_BA = 2.0 * (math.log(2.0) - u_BA - F.softplus(-2.0 * u_BA))
-        log_prob_B1 = (log_normal_BA - log_tanh_jac_BA).sum(-1, keepdim=True)
-        return torch.tanh(u_BA), log_prob_B1
+        log_normal_BA = -0.5 * eps_BA.pow(2) - log_std_BA - _HALF_LOG_2PI
+        return torch.tanh(u_BA), squashed_log_prob(log_normal_BA, u_BA)
+
+    def sample_pre_tanh(
+        self, latent_BD: Tensor, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """(a_BA, u_BA, logp_B1) (PPO): the same draw as `sample` for the same generator
+        state, plus the pre-tanh u, with logp computed from u exactly as `log_prob`
+        recomputes it in the update, so PPO's first-epoch ratio is 1 even where std is tiny
+        next to |mean| (there the eps form of `sample` and the u form differ by float32
+        cancellation in u - mean)."""
+        mean_BA, log_std_BA = self(latent_BD)
+        eps_BA = torch.randn(mean_BA.shape, generator=generator, device=mean_BA.device, dtype=mean_BA.dtype)
+        u_BA = mean_BA + log_std_BA.exp() * eps_BA
+        return torch.tanh(u_BA), u_BA, tanh_gaussian_log_prob(mean_BA, log_std_BA, u_BA)
+
+    def log_prob(self, latent_BD: Tensor, u_BA: Tensor) -> Tensor:
+        """log pi(a | h) of a = tanh(u) from a stored PRE-tanh sample u: [B, 1] (never
+        through atanh of a saturated +-1)."""
+        mean_BA, log_std_BA = self(latent_BD)
+        return tanh_gaussian_log_prob(mean_BA, log_std_BA, u_BA.to(mean_BA.dtype))
 
     def deterministic(self, latent_BD: Tensor) -> Tensor:
         """Test-time action tanh(mean)."""
         return torch.tanh(self(latent_BD)[0])
+
+
+def squashed_log_prob(log_normal_BA: Tensor, u_BA: Tensor) -> Tensor:
+    """log pi(tanh(u)) from the Gaussian's per-dimension log density at u: subtracts
+    sum_j log(1 - tanh(u_j)^2), written stably as 2 (log 2 - u - softplus(-2u)); [B, 1]."""
+    log_tanh_jac_BA = 2.0 * (math.log(2.0) - u_BA - F.softplus(-2.0 * u_BA))
+    return (log_normal_BA - log_tanh_jac_BA).sum(-1, keepdim=True)
+
+
+def tanh_gaussian_log_prob(mean_BA: Tensor, log_std_BA: Tensor, u_BA: Tensor) -> Tensor:
+    """log pi(tanh(u)) of the tanh-squashed N(mean, exp(log_std)) at pre-tanh u: [B, 1]."""
+    z_BA = (u_BA - mean_BA) * torch.exp(-log_std_BA)
+    log_normal_BA = -0.5 * z_BA.pow(2) - log_std_BA - _HALF_LOG_2PI
+    return squashed_log_prob(log_normal_BA, u_BA)
+
+
+def squashed_entropy(mean_BA: Tensor, log_std_BA: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """One-sample reparameterised estimate of the entropy of the SQUASHED policy,
+    -log pi(tanh(u)), u ~ N(mean, std): [B, 1]. Unlike the pre-tanh Gaussian's entropy it
+    falls when actions saturate at +-1, so an entropy bonus cannot buy entropy by inflating
+    std (measured on `overtake` with PPO: with the Gaussian's entropy the std grew every
+    update and the policy ended in bang-bang actions that never passed the slow car)."""
+    eps_BA = torch.randn(mean_BA.shape, generator=generator, device=mean_BA.device, dtype=mean_BA.dtype)
+    u_BA = mean_BA + log_std_BA.exp() * eps_BA
+    return -tanh_gaussian_log_prob(mean_BA, log_std_BA, u_BA)

@@ -1,0 +1,1 @@
+"""The paper's scenarios (and the small test tasks) as simulator-neutral specs."""

@@ -206,3 +206,18 @@ def with_drivers(spec: ScenarioSpec, split: str, drivers: Mapping[str, Sequence[
     old = spec.splits[split]
     splits = {**spec.splits, split: replace(old, drivers=replace(old.drivers, **changes))}
     return replace(spec, splits=splits)
+
+
+def parse_drivers(items: list[str]) -> dict[str, list[float] | float]:
+    """`["ignore_foe_prob=0.8,1.0", "sigma=0.2"]` -> {"ignore_foe_prob": [0.8, 1.0], "sigma": 0.2}."""
+    out: dict[str, list[float] | float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            numbers = [float(v) for v in value.split(",")] if sep else []
+        except ValueError:
+            numbers = []
+        if not numbers or len(numbers) > 2:
+            raise ValueError(f"--drivers takes FIELD=LOW,HIGH (or sigma=VALUE), got {item!r}")
+        out[name.strip()] = numbers[0] if len(numbers) == 1 else numbers
+    return out

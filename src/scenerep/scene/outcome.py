@@ -8,10 +8,11 @@ collision or leaving the viable routes, 0 otherwise.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from enum import Enum
 
-from scenerep.backends.base import Mission
 from scenerep.scene.lane_graph import LaneGraph
+from scenerep.scene.world import Mission
 
 
 class Outcome(str, Enum):
@@ -76,3 +77,16 @@ class OutcomeJudge:
         if step >= self.max_steps:
             return Outcome.TIMEOUT
         return None
+
+
+#: The rate of each outcome, by the name it has in progress.csv and eval.json.
+RATE_OUTCOMES = {"success_rate": Outcome.SUCCESS, "collision_rate": Outcome.COLLISION,
+                 "stagnation_rate": Outcome.TIMEOUT, "off_route_rate": Outcome.OFF_ROUTE}
+
+
+def outcome_rates(outcomes: Sequence[str]) -> dict[str, float]:
+    """Share of each outcome among `outcomes` (0 for all when there are none). Training
+    rates count every episode of the window; evaluation passes only the episodes without
+    a simulator error."""
+    n = max(len(outcomes), 1)
+    return {name: sum(o == outcome.value for o in outcomes) / n for name, outcome in RATE_OUTCOMES.items()}

@@ -39,8 +39,8 @@ import cv2
 import imageio.v3 as iio
 import numpy as np
 
-from scenerep.backends.base import VehicleStates
 from scenerep.scene.lane_graph import LaneGraph
+from scenerep.scene.world import VehicleStates
 
 CHANNELS = ("drivable", "lane_markings", "vehicles", "ego", "route")
 """Channel order of a rendered frame."""

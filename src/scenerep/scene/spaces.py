@@ -66,3 +66,11 @@ def observation_space(cfg: StateConfig) -> gym.spaces.Dict:
             ROUTE_MASK: gym.spaces.MultiBinary((n1, cfg.num_routes, cfg.route_points)),
         }
     )
+
+
+def state_config_from_space(obs_space: gym.spaces.Dict) -> StateConfig:
+    """Recover the sizes of a `StateConfig` from an observation space's shapes (the search
+    radii and waypoint spacing, which no shape shows, keep their defaults)."""
+    n1, t_h, _ = obs_space[MOTION_HISTORY].shape
+    _, n_k, t_k, _ = obs_space[CANDIDATE_ROUTES].shape
+    return StateConfig(n_neighbours=n1 - 1, history_steps=t_h, num_routes=n_k, route_points=t_k)

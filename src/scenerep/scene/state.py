@@ -25,7 +25,6 @@ from collections.abc import Set as AbstractSet
 
 import numpy as np
 
-from scenerep.backends.base import VehicleStates
 from scenerep.scene.lane_graph import LaneGraph, wrap_to_pi
 from scenerep.scene.routes import candidate_routes_batch
 from scenerep.scene.spaces import (
@@ -36,6 +35,7 @@ from scenerep.scene.spaces import (
     ROUTE_MASK,
     StateConfig,
 )
+from scenerep.scene.world import VehicleStates
 
 Pose = tuple[float, float, float]
 

@@ -19,7 +19,6 @@ import dataclasses
 import json
 import os
 import random
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -27,6 +26,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+
+from scenerep.files import atomic_write
 
 FORMAT = "scenerep-checkpoint"
 FORMAT_VERSION = 1
@@ -113,22 +114,6 @@ def save_checkpoint(
     }
     atomic_write(path, lambda f: torch.save(payload, f))
     return path
-
-
-def atomic_write(path: Path, write) -> None:
-    """Write via a temp file in the same directory, fsync, then os.replace: a crash never
-    leaves a half-written file under the real name."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def load_checkpoint(

@@ -14,6 +14,7 @@ import traceback
 from typing import Any
 
 from scenerep.envs.scenario_env import ScenarioEnv
+from scenerep.training.config import TrainConfig
 
 
 def _worker(conn, env_kwargs: dict[str, Any]) -> None:
@@ -89,3 +90,10 @@ class EnvProcess:
             if self._proc.is_alive():
                 self._proc.kill()
         self._conn.close()
+
+
+def make_train_env(cfg: TrainConfig) -> ScenarioEnv | EnvProcess:
+    """The train-split env of a run: in a worker process with `cfg.overlap`, else in this one."""
+    env_kwargs = dict(scenario=cfg.scenario, split="train", backend=cfg.backend, frame_skip=cfg.frame_skip,
+                      state=cfg.state, backend_kwargs=cfg.backend_kwargs, raster=cfg.raster or None)
+    return EnvProcess(**env_kwargs) if cfg.overlap else ScenarioEnv(**env_kwargs)

@@ -1,5 +1,6 @@
 """How an agent learns from the interaction the `Trainer` drives: one small interface,
-two implementations, so every agent shares one loop, logging and checkpointing.
+two implementations, so every agent shares one loop, logging and checkpointing. A learner
+wraps a built agent (`scenerep.registry.build_learner` picks which by name).
 
 - `OffPolicyLearner` (SAC family: scenerep, mst*, slt-no-routes, sac-lstm, drq): random
   warm-up actions, a replay buffer, one update per agent step after warm-up (Algorithm 1).
@@ -19,7 +20,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from scenerep.training.replay import ReplayBuffer
+from scenerep.data.replay import ReplayBuffer
+from scenerep.envs.action import ACTION_DIM
 
 
 class Learner(Protocol):
@@ -77,7 +79,7 @@ class OffPolicyLearner:
 
     def act(self, obs, step: int) -> np.ndarray:
         if step < self.policy_start_step:
-            return self.rng.uniform(-1.0, 1.0, 2).astype(np.float32)
+            return self.rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
         return self.agent.act(obs, deterministic=False)
 
     def update_due(self, step: int) -> bool:
@@ -153,39 +155,8 @@ class OnPolicyLearner:
         self.agent.load_state_dict(state["agent"])
 
     def save_data(self, directory: Path) -> None:
-        """The unfinished rollout (arrays and fill level), so a resumed run continues it."""
-        from scenerep.training.checkpoint import atomic_write
-
-        r = self.rollout
-        arrays = {f"obs/{k}": v for k, v in r.obs.items()}
-        arrays.update({name: getattr(r, name) for name in ROLLOUT_ARRAYS})
-        arrays["pos"] = np.array(r.pos)
-        directory.mkdir(parents=True, exist_ok=True)
-        atomic_write(directory / "rollout.npz", lambda f: np.savez(f, **arrays))
+        """The unfinished rollout, so a resumed run continues it."""
+        self.rollout.save(directory)
 
     def load_data(self, directory: Path) -> None:
-        r = self.rollout
-        with np.load(directory / "rollout.npz", allow_pickle=False) as data:
-            for k, v in r.obs.items():
-                v[...] = data[f"obs/{k}"]
-            for name in ROLLOUT_ARRAYS:
-                getattr(r, name)[...] = data[name]
-            r.reset()
-            r.pos = int(data["pos"])
-
-
-ROLLOUT_ARRAYS = ("u", "actions", "logp", "values", "rewards", "terminated", "truncated", "next_values")
-
-
-def make_learner(agent_name: str, obs_space: gym.spaces.Dict, agent_cfg, device: torch.device, seed: int):
-    """The agent `agent_name` with its learner, for an env's observation space."""
-    from scenerep.agents.registry import build_agent
-
-    agent = build_agent(agent_name, obs_space, agent_cfg, device, seed)
-    if agent_name == "ppo":
-        from scenerep.scene.spaces import BEV
-
-        return OnPolicyLearner(agent, gym.spaces.Dict({BEV: obs_space[BEV]}))
-    if agent_name == "dt":
-        raise ValueError("agent 'dt' learns offline from a dataset: `scenerep train --agent dt --dataset FILE`")
-    return OffPolicyLearner(agent, obs_space, device, seed)
+        self.rollout.load(directory)

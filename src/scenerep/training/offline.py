@@ -4,13 +4,12 @@ Same run folder as every agent: `config.json` (the run, the agent's `DTConfig`, 
 the data came from, the dataset's path and meta), `progress.csv` (every `log_every`
 updates: step, loss_action, lr, steps_per_s, wall_s), TensorBoard events and
 `checkpoints/last` (atomic, with the window sampler's RNG), so `--resume` continues
-exactly. There are no training episodes to rank checkpoints by, so there is no `best`:
+exactly; written by `training.run_folder` as for online runs. There are no training episodes to rank checkpoints by, so there is no `best`:
 evaluation uses `last`. `steps` counts gradient updates.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import sys
@@ -23,18 +22,19 @@ import numpy as np
 import torch
 
 import scenerep
+from scenerep.agents.common import NonFiniteLossError
 from scenerep.agents.dt import DTAgent, DTConfig
-from scenerep.agents.sac import NonFiniteLossError
-from scenerep.evaluation import git_commit
+from scenerep.data.episodes import EpisodeDataset
+from scenerep.files import git_commit
 from scenerep.scene.spaces import StateConfig
 from scenerep.training.checkpoint import load_checkpoint
-from scenerep.training.dataset import EpisodeDataset
-from scenerep.training.trainer import (
-    TrainConfig,
+from scenerep.training.config import TrainConfig, resolve_device
+from scenerep.training.run_folder import (
+    ProgressLog,
     check_run_folder,
     last_checkpoint_dir,
-    resolve_device,
     write_checkpoint_dir,
+    write_config,
 )
 
 FIELDS = ("step", "loss_action", "lr", "steps_per_s", "wall_s")
@@ -93,16 +93,8 @@ def train_offline(train: TrainConfig, cfg: DTConfig, out: Path, dataset: str | P
         "git_commit": git_commit(),
         "torch_version": torch.__version__,
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
-
-    from torch.utils.tensorboard import SummaryWriter
-
-    writer = SummaryWriter(str(out / "tensorboard"), purge_step=c.step or None)
-    progress_path = out / "progress.csv"
-    if not progress_path.exists() or c.step == 0:
-        with open(progress_path, "w", newline="") as f:
-            csv.writer(f).writerow(FIELDS)
+    write_config(out, config)
+    log = ProgressLog(out, FIELDS, resume_step=c.step)
 
     def save() -> None:
         state_ = {"agent": agent.state_dict(), "rng": {"bit_generator": json.dumps(rng.bit_generator.state)}}
@@ -127,10 +119,7 @@ def train_offline(train: TrainConfig, cfg: DTConfig, out: Path, dataset: str | P
                 t_last, step_last = now, c.step
                 c.wall_s = now - t_start
                 lr = agent.optimizer.param_groups[0]["lr"]
-                with open(progress_path, "a", newline="") as f:
-                    csv.writer(f).writerow([c.step, loss, lr, sps, c.wall_s])
-                writer.add_scalar("train/loss_action", loss, c.step)
-                writer.add_scalar("train/lr", lr, c.step)
+                log.log(c.step, {"step": c.step, "loss_action": loss, "lr": lr, "steps_per_s": sps, "wall_s": c.wall_s})
                 if progress:
                     print(f"update {c.step}/{train.steps} loss {loss:.4f} lr {lr:.2e} sps {sps:.1f}",
                           file=sys.stderr if sys.stderr.isatty() else sys.stdout, flush=True)
@@ -140,6 +129,6 @@ def train_offline(train: TrainConfig, cfg: DTConfig, out: Path, dataset: str | P
         c.wall_s = time.perf_counter() - t_start
         save()
     finally:
-        writer.close()
+        log.close()
     print(f"trained dt for {c.step} updates on {len(data)} episodes in {c.wall_s / 60:.1f} min; run in {out}")
     return 0

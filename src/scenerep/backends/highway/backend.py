@@ -13,11 +13,12 @@ import os
 import numpy as np
 from highway_env.vehicle.controller import ControlledVehicle
 
-from scenerep.backends.base import Mission, SimError, VehicleStates
+from scenerep.backends.base import SimError
 from scenerep.backends.highway import arrival_model, junction_model, roads
 from scenerep.backends.highway.traffic import DriverParams, JunctionRoad, TrafficVehicle, _update_lane
 from scenerep.scenarios.catalog import SIM_DT, ScenarioSpec
 from scenerep.scene.lane_graph import Lane, LaneGraph, wrap_to_pi
+from scenerep.scene.world import Mission, VehicleStates
 
 FLIP = np.array([1.0, -1.0])
 VEHICLE_ID_ATTR = "scenerep_id"  # attribute holding a vehicle's stable id (ego 0, traffic from 1)

@@ -35,11 +35,12 @@ from pathlib import Path
 
 import numpy as np
 
-from scenerep.backends.base import Mission, SimError, VehicleStates
+from scenerep.backends.base import SimError
 from scenerep.backends.smarts import networks, scenarios
 from scenerep.backends.smarts.runtime import kill_procs, make_process_factory, smarts_home
 from scenerep.scenarios.catalog import SIM_DT, ScenarioSpec
 from scenerep.scene.lane_graph import Lane, LaneGraph, polyline, wrap_to_pi
+from scenerep.scene.world import Mission, VehicleStates
 
 EGO = "ego"
 EGO_ENTRY_SPEED = (3.0, 6.0)  # m/s, as the highway backend

@@ -47,8 +47,8 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
 def make_process_factory(started: list):
     """A SMARTS `LocalSumoProcess` subclass whose sumo dies with this process; every
     `Popen` it starts is appended to `started` (so its owner can kill exactly its own)."""
-    from smarts.core.utils.sumo_utils import SUMO_PATH, LocalSumoProcess
     from smarts.core.utils import networking
+    from smarts.core.utils.sumo_utils import SUMO_PATH, LocalSumoProcess
 
     class DeathPactSumoProcess(LocalSumoProcess):
         def generate(self, base_params, sumo_binary="sumo"):

@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from scenerep.files import atomic_write as _atomic_write
 from scenerep.scene.spaces import StateConfig, observation_space
-from scenerep.training.checkpoint import atomic_write as _atomic_write
 
 FORMAT = "scenerep-replay"
 FORMAT_VERSION = 1

@@ -1,13 +1,22 @@
-"""`scenerep` command line: scenarios, evaluate, train, bench, demo."""
+"""`scenerep` command line: scenarios, evaluate, train, bench, demo (argparse only: each
+subcommand turns its options into one call of the package)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from scenerep.backends import BACKENDS
+from scenerep.cli.options import (
+    add_traffic_arguments,
+    add_train_arguments,
+    backend_kwargs_from_args,
+    configs_from_args,
+)
+from scenerep.registry import check_agent, make_trainer
 from scenerep.scenarios.catalog import SCENARIOS, SPLITS, get_scenario
 
 
@@ -19,8 +28,6 @@ def _scenario(name: str) -> str:
 
 
 def _agent(name: str) -> str:
-    from scenerep.agents.registry import check_agent
-
     try:
         return check_agent(name)
     except ValueError as exc:
@@ -36,51 +43,24 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from scenerep.evaluation import evaluate, format_table
-    from scenerep.training.runs import backend_kwargs_from_args
+    from scenerep.evaluation import evaluate_rule_based, evaluate_run, format_table
 
-    env_kwargs = {"frame_skip": args.frame_skip}
+    out = Path(args.out) if args.out else None
+    common = dict(split=args.split, episodes=args.episodes, seed=args.seed, out_dir=out, render=args.render)
     if args.run is not None:
         if args.n_neighbours is not None:
             print("error: --n-neighbours is for rule-based agents; a run's state sizes are its model's",
                   file=sys.stderr)
             return 2
-        from scenerep.training.runs import load_run_policy
-
-        make_policy, agent_name, run_cfg = load_run_policy(Path(args.run), args.checkpoint, args.device)
-        scenario = args.scenario or run_cfg["env"]["scenario"]
-        backend = args.backend or run_cfg["env"]["backend"]
-        from scenerep.training.trainer import run_env_kwargs
-
-        env_kwargs = run_env_kwargs(run_cfg)
-        env_kwargs["backend_kwargs"].update(backend_kwargs_from_args(args))
-        from scenerep.analysis.curves import flat_settings
-
-        run_info = {"seed": run_cfg["train"]["seed"], "checkpoint": run_cfg["checkpoint"],
-                    "settings": flat_settings(run_cfg)}
+        summary = evaluate_run(Path(args.run), args.checkpoint, scenario=args.scenario, backend=args.backend,
+                               backend_overrides=backend_kwargs_from_args(args), device=args.device, **common)
     else:
         if args.agent is None:
             print("error: give --agent NAME (rule-based) or --run RUN (a trained agent)", file=sys.stderr)
             return 2
-        from scenerep.agents.registry import make_rule_based
-
-        agent_name = args.agent
-        run_info = None
-        scenario = args.scenario or "left_turn"
-        backend = args.backend or "highway"
-        env_kwargs["backend_kwargs"] = backend_kwargs_from_args(args)
-        from scenerep.agents.registry import RULE_BASED_NEIGHBOURS
-
-        n_neighbours = args.n_neighbours if args.n_neighbours is not None else RULE_BASED_NEIGHBOURS.get(agent_name)
-        if n_neighbours is not None:
-            env_kwargs["state"] = {"n_neighbours": n_neighbours}
-
-        def make_policy(env):
-            return make_rule_based(agent_name, env)
-
-    out = Path(args.out) if args.out else None
-    summary = evaluate(make_policy, scenario, args.split, args.episodes, args.seed, out, backend,
-                       args.render, agent_name, env_kwargs, run_info=run_info)
+        summary = evaluate_rule_based(args.agent, args.scenario or "left_turn", backend=args.backend or "highway",
+                                      frame_skip=args.frame_skip, backend_kwargs=backend_kwargs_from_args(args),
+                                      n_neighbours=args.n_neighbours, **common)
     print(format_table(summary))
     if out is not None:
         print(f"wrote {out / 'eval.json'} and {out / 'episodes.csv'}")
@@ -123,39 +103,21 @@ def cmd_table(args: argparse.Namespace) -> int:
 
 def cmd_render_state(args: argparse.Namespace) -> int:
     """Write the raster frames the image agents (drq, ppo) observe, one PNG per step."""
-    from dataclasses import replace
-
-    from scenerep.agents.registry import make_rule_based
-    from scenerep.envs.scenario_env import ScenarioEnv
-    from scenerep.scene.raster import RasterConfig, write_png
-    from scenerep.scene.spaces import BEV
+    from scenerep.analysis.state_frames import write_state_frames
+    from scenerep.scene.raster import RasterConfig
 
     raster = replace(RasterConfig(), **{k: v for k, v in (("size", args.size), ("resolution", args.resolution),
                                                            ("frames", args.frames)) if v is not None})
-    env = ScenarioEnv(scenario=args.scenario, split=args.split, frame_skip=args.frame_skip, raster=raster)
-    policy = make_rule_based(args.agent, env)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    obs, info = env.reset(seed=args.episode)
-    policy.reset()
-    written = 0
-    try:
-        for t in range(args.steps):
-            if t % args.every == 0:
-                write_png(obs[BEV], out / f"step_{t:04d}.png")
-                written += 1
-            obs, _, term, trunc, info = env.step(policy.act(obs, info))
-            if term or trunc:
-                break
-    finally:
-        env.close()
+    written = write_state_frames(out, raster, scenario=args.scenario, split=args.split, episode=args.episode,
+                                 agent=args.agent, steps=args.steps, every=args.every, frame_skip=args.frame_skip)
     print(f"wrote {written} PNGs ({raster.frames} frames each, oldest left; {raster.size}x{raster.size} px at "
           f"{raster.resolution} m/px) to {out}")
     return 0
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from scenerep.agents.dt import collect_dataset
+    from scenerep.collect import collect_dataset
 
     ds = collect_dataset(Path(args.run), args.episodes, out=Path(args.out), max_attempts=args.max_attempts,
                          split=args.split, device=args.device, resume=args.resume)
@@ -181,13 +143,29 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from scenerep.training.runs import train_from_args
+    from scenerep.runs import saved_configs
 
-    return train_from_args(args)
+    out = Path(args.out)
+    if args.resume:
+        train, agent_cfg = saved_configs(out)
+        if args.steps is not None:
+            train.steps = args.steps  # a resumed run may be extended
+    else:
+        train, agent_cfg = configs_from_args(args)
+    if train.agent == "dt":
+        from scenerep.training.offline import train_offline
+
+        return train_offline(train, agent_cfg, out, dataset=args.dataset, resume=args.resume)
+    if args.dataset is not None:
+        raise ValueError(f"--dataset is for agent 'dt' (offline); {train.agent!r} learns from the simulator")
+    c = make_trainer(train, agent_cfg, out, resume=args.resume).train()
+    print(f"trained {c.step} steps, {c.episodes} episodes in {c.wall_s / 60:.1f} min; "
+          f"best training success {max(c.best_success, 0):.2f} at step {c.best_step}; run in {out}")
+    return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from scenerep.training.runs import demo
+    from scenerep.demo import demo
 
     return demo(Path(args.out))
 
@@ -198,8 +176,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("scenarios", help="list the scenarios and backends")
     s.set_defaults(func=cmd_scenarios)
-
-    from scenerep.training.runs import add_traffic_arguments, add_train_arguments
 
     e = sub.add_parser("evaluate", help="evaluate an agent on a scenario split")
     e.add_argument("--agent", type=_agent, help="a rule-based agent (rdm, careful)")

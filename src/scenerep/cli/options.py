@@ -1,5 +1,5 @@
-"""Glue between the CLI and the trainer: options from the config dataclasses, run folders,
-the demo, and policies for evaluating a run."""
+"""Options of the `scenerep` commands: one option per settings-dataclass field (its
+docstring is the help), the traffic options, and the dataclasses built from parsed options."""
 
 from __future__ import annotations
 
@@ -7,16 +7,14 @@ import argparse
 import ast
 import dataclasses
 import inspect
-import json
 import typing
 from functools import lru_cache
-from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-import numpy as np
-
-from scenerep.training.config import AgentConfig
-from scenerep.training.trainer import TrainConfig, Trainer, load_agent
+from scenerep.backends.highway import JUNCTION_MODELS, arrival_model
+from scenerep.registry import CONFIG_CLASSES, LEARNED, PRESET_DEFAULTS, config_class, default_config
+from scenerep.scenarios.catalog import SCENARIOS, get_scenario, parse_drivers
+from scenerep.training.config import TrainConfig
 
 #: TrainConfig fields set by hand-written options (or not exposed).
 _MANUAL = {"state", "backend_kwargs", "raster"}
@@ -58,19 +56,8 @@ def _add_dataclass_options(parser: argparse.ArgumentParser, cls: type, skip: set
             _add_option(group, f.name, hints[f.name], f"{docs.get(f.name, '')} (default: {_default(f)})")
 
 
-def _agent_config_classes() -> dict[str, type]:
-    """Settings dataclass -> the agents it configures (for option help)."""
-    from scenerep.agents.dt import DTConfig
-    from scenerep.agents.ppo import PPOConfig
-
-    return {AgentConfig: "SAC family: scenerep, mst*, slt-no-routes, sac-lstm, drq", PPOConfig: "ppo",
-            DTConfig: "dt"}
-
-
 def add_junctions_argument(parser: argparse.ArgumentParser) -> None:
     """`--junctions`: the highway backend's junction model (see `JunctionRoad`)."""
-    from scenerep.backends.highway import JUNCTION_MODELS
-
     parser.add_argument("--junctions", choices=JUNCTION_MODELS, default=None,
                         help="highway traffic's junction rule: route (default) or straight (the traffic "
                              "before commit c49fb41, to reproduce the runs made on it)")
@@ -88,21 +75,6 @@ def add_traffic_arguments(parser: argparse.ArgumentParser) -> None:
                              "ignore_foe_prob=0.8,1.0 or sigma=0.2: for calibration sweeps")
 
 
-def parse_drivers(items: list[str]) -> dict[str, list[float] | float]:
-    """`["ignore_foe_prob=0.8,1.0", "sigma=0.2"]` -> {"ignore_foe_prob": [0.8, 1.0], "sigma": 0.2}."""
-    out: dict[str, list[float] | float] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        try:
-            numbers = [float(v) for v in value.split(",")] if sep else []
-        except ValueError:
-            numbers = []
-        if not numbers or len(numbers) > 2:
-            raise ValueError(f"--drivers takes FIELD=LOW,HIGH (or sigma=VALUE), got {item!r}")
-        out[name.strip()] = numbers[0] if len(numbers) == 1 else numbers
-    return out
-
-
 def backend_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """Backend settings given on the command line (only those given)."""
     kw: dict[str, Any] = {}
@@ -111,8 +83,6 @@ def backend_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "junctions", None) is not None:
         kw["junctions"] = args.junctions
     if getattr(args, "arrivals", None) is not None:
-        from scenerep.backends.highway import arrival_model
-
         arrival_model(args.arrivals)  # a clear error before any simulator starts
         kw["arrivals"] = args.arrivals
     if getattr(args, "drivers", None):
@@ -122,12 +92,8 @@ def backend_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """`scenerep train` options: every TrainConfig field and every field of the agents'
-    configs (AgentConfig, PPOConfig, DTConfig), plus a few more. A field several agents
+    configs (SACConfig, PPOConfig, DTConfig), plus a few more. A field several agents
     share (`--lr`, `--gamma`, ...) is one option applied to whichever agent is trained."""
-    from scenerep.agents.registry import LEARNED
-    from scenerep.agents.sac import PRESET_DEFAULTS
-    from scenerep.scenarios.catalog import SCENARIOS
-
     parser.add_argument("--out", required=True, help="run folder (config.json, progress.csv, checkpoints/)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--flow-scale", type=float, default=None, help="multiply the scenario's traffic flows")
@@ -135,7 +101,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default=None, help="dt: episode dataset from `scenerep collect`")
     _add_dataclass_options(parser, TrainConfig, _MANUAL, "run")
     seen: set[str] = set()
-    classes = _agent_config_classes()
+    classes = CONFIG_CLASSES
     short = {cls: who.split(":")[0] for cls, who in classes.items()}
     for cls, who in classes.items():
         group = parser.add_argument_group(f"{cls.__name__} ({who}; paper / original defaults)")
@@ -161,9 +127,6 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 def configs_from_args(args: argparse.Namespace) -> tuple[TrainConfig, Any]:
     """Dataclasses from parsed options (options left unset keep the agent's defaults).
     An option the chosen agent has no field for is an error, not silently ignored."""
-    from scenerep.agents.registry import LEARNED, config_class, default_config
-    from scenerep.scenarios.catalog import get_scenario
-
     train_kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                 if f.name not in _MANUAL and getattr(args, f.name, None) is not None}
     backend_kw = backend_kwargs_from_args(args)
@@ -175,83 +138,10 @@ def configs_from_args(args: argparse.Namespace) -> tuple[TrainConfig, Any]:
     get_scenario(train.scenario)
     cls = config_class(train.agent)
     own = {f.name for f in dataclasses.fields(cls)}
-    given = {f.name for c in _agent_config_classes() for f in dataclasses.fields(c)
+    given = {f.name for c in CONFIG_CLASSES for f in dataclasses.fields(c)
              if getattr(args, f.name, None) is not None}
     foreign = sorted(given - own)
     if foreign:
         flags = ", ".join("--" + n.replace("_", "-") for n in foreign)
         raise ValueError(f"option(s) {flags} do not apply to agent {train.agent!r} ({cls.__name__})")
     return train, default_config(train.agent, **{n: getattr(args, n) for n in given})
-
-
-def train_from_args(args: argparse.Namespace) -> int:
-    from scenerep.agents.registry import config_class
-
-    out = Path(args.out)
-    if args.resume:
-        saved = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else None
-        if saved is None:
-            raise ValueError(f"--resume: {out} holds no run (no config.json)")
-        train = TrainConfig(**saved["train"])
-        if args.steps is not None:
-            train.steps = args.steps  # a resumed run may be extended
-        agent_cfg = config_class(train.agent).from_dict(saved["agent"])
-    else:
-        train, agent_cfg = configs_from_args(args)
-    if train.agent == "dt":
-        from scenerep.training.offline import train_offline
-
-        return train_offline(train, agent_cfg, out, dataset=args.dataset, resume=args.resume)
-    if args.dataset is not None:
-        raise ValueError(f"--dataset is for agent 'dt' (offline); {train.agent!r} learns from the simulator")
-    trainer = Trainer(train, agent_cfg, out, resume=args.resume)
-    c = trainer.train()
-    print(f"trained {c.step} steps, {c.episodes} episodes in {c.wall_s / 60:.1f} min; "
-          f"best training success {max(c.best_success, 0):.2f} at step {c.best_step}; run in {out}")
-    return 0
-
-
-class RunPolicy:
-    """A trained agent as an evaluation policy: the mean action (deterministic)."""
-
-    def __init__(self, agent) -> None:
-        self.agent = agent
-
-    def reset(self) -> None:
-        pass
-
-    def act(self, obs: dict[str, np.ndarray], info: dict) -> np.ndarray:
-        return self.agent.act(obs, deterministic=True)
-
-
-def load_run_policy(run: Path, which: str, device: str) -> tuple[Callable, str, dict]:
-    """(make_policy(env), agent name, run config) for evaluating a run's checkpoint."""
-    agent, config = load_agent(run, which, device)
-    name = config["train"]["agent"]
-    if name == "dt":
-        from scenerep.agents.dt import DTPolicy
-
-        return (lambda env: DTPolicy(agent)), name, config
-    return (lambda env: RunPolicy(agent)), name, config
-
-
-def demo(out: Path) -> int:
-    """`make demo`: train scenerep briefly on left_turn, evaluate it on the test split,
-    render an episode. A few minutes on two CPU cores."""
-    from scenerep.evaluation import evaluate, format_table
-
-    run = out / "run"
-    train = TrainConfig(agent="scenerep", scenario="left_turn", steps=2000, seed=0, log_every=100,
-                        checkpoint_every=5)
-    agent_cfg = AgentConfig(warmup_steps=500)
-    resume = (run / "checkpoints" / "last").exists()
-    c = Trainer(train, agent_cfg, run, resume=resume).train()
-    print(f"demo training: {c.step} steps, {c.episodes} episodes, {c.wall_s:.0f} s")
-    make_policy, name, _ = load_run_policy(run, "last", "auto")
-    summary = evaluate(make_policy, "left_turn", "test", episodes=5, seed=0, out_dir=out / "eval",
-                       render=1, agent_name=name)
-    print(format_table(summary))
-    print(f"wrote {out / 'eval' / 'eval.json'}, a rendered episode in {out / 'eval' / 'videos'}, "
-          f"training log in {run / 'progress.csv'}")
-    print("A 2000-step demo shows the pipeline works; see the README for full 100k-step runs.")
-    return 0

@@ -26,6 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from scenerep.envs.action import ACTION_DIM
+from scenerep.files import atomic_write
 from scenerep.scene.spaces import (
     CANDIDATE_ROUTES,
     MOTION_HISTORY,
@@ -33,11 +35,9 @@ from scenerep.scene.spaces import (
     OBS_KEYS,
     ROUTE_MASK,
 )
-from scenerep.training.checkpoint import atomic_write
 
 FORMAT = "scenerep-episode-dataset"
 FORMAT_VERSION = 1
-ACTION_DIM = 2
 _DTYPES = {MOTION_HISTORY: np.float32, MOTION_MASK: np.int8,
            CANDIDATE_ROUTES: np.float32, ROUTE_MASK: np.int8}
 #: Trailing rank of each observation array (without the step axis).

@@ -1,0 +1,181 @@
+"""The one place where names become things: agent names to their settings classes, agents,
+learners and trainers, and the rule-based drivers.
+
+Everything below this module takes built objects (an encoder, an agent, a learner, an
+env); everything above it (run folders, evaluation, the CLI) asks here by name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import torch
+
+from scenerep.agents.common import seeded_init
+from scenerep.agents.drq import DrQAgent
+from scenerep.agents.dt import DTAgent, DTConfig
+from scenerep.agents.ppo import PPOAgent, PPOConfig
+from scenerep.agents.rule_based import CAREFUL, RDM, GapAcceptanceDriver, RuleBasedDriver
+from scenerep.agents.sac import SACAgent, SACConfig
+from scenerep.models.cnn import ConvEncoder
+from scenerep.models.mst import MultiStageTransformer
+from scenerep.models.recurrent import RecurrentSceneEncoder
+from scenerep.scene.raster import RasterConfig
+from scenerep.scene.spaces import BEV, state_config_from_space
+from scenerep.training.config import TrainConfig, resolve_device
+from scenerep.training.env_process import make_train_env
+from scenerep.training.learners import Learner, OffPolicyLearner, OnPolicyLearner
+from scenerep.training.trainer import Trainer
+
+#: Paper variants (Table V ablations) and the SAC baselines: which parts an agent has.
+#: `encoder`: "mst" (Section III-B), "lstm" (baseline 2, `models.recurrent`) or "cnn"
+#: (DrQ, baseline 1, on raster frames; `models.cnn`, random-shift augmentation).
+PRESETS: dict[str, dict[str, Any]] = {
+    "scenerep": dict(encoder="mst", use_slt=True, use_routes=True, use_ego_routes=True),
+    "mst": dict(encoder="mst", use_slt=False, use_routes=True, use_ego_routes=True),
+    "mst-no-ego-routes": dict(encoder="mst", use_slt=False, use_routes=True, use_ego_routes=False),
+    "mst-no-routes": dict(encoder="mst", use_slt=False, use_routes=False, use_ego_routes=False),
+    "slt-no-routes": dict(encoder="mst", use_slt=True, use_routes=False, use_ego_routes=False),
+    "sac-lstm": dict(encoder="lstm", use_slt=False),
+    "drq": dict(encoder="cnn", use_slt=False),
+}
+
+#: Settings where a baseline's own paper differs from Table II (`original-code.md`);
+#: applied as the defaults of that agent, still overridable on the CLI.
+PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
+    "sac-lstm": dict(augment=False),  # plain SAC: upsilon is part of the Scene-Rep method
+    "drq": dict(augment=False, batch_size=128, tau=0.01, init_alpha=0.1, lr=1e-4),
+}
+
+RULE_BASED = {"rdm": RDM, "careful": CAREFUL}
+#: Neighbours each rule-based driver observes when evaluated (None: the state's default, 5,
+#: Table II). The careful driver sees 12: with the 5 nearest it misses cars approaching
+#: behind the ones queued beside it, and collides with them (README, calibration).
+RULE_BASED_NEIGHBOURS: dict[str, int | None] = {"rdm": None, "careful": 12}
+#: Learned agents (trained with `scenerep train`, evaluated from a run folder): the SAC
+#: family (Scene-Rep, its ablations, SAC-LSTM, DrQ), PPO and the Decision Transformer.
+LEARNED = (*PRESETS, "ppo", "dt")
+AGENTS = (*RULE_BASED, *LEARNED)
+#: Agents that observe bird's-eye raster frames: their env renders them (`raster`).
+IMAGE_AGENTS = ("drq", "ppo")
+#: Settings dataclass -> the agents it configures (for option help).
+CONFIG_CLASSES: dict[type, str] = {SACConfig: "SAC family: scenerep, mst*, slt-no-routes, sac-lstm, drq",
+                                   PPOConfig: "ppo", DTConfig: "dt"}
+
+
+def config_class(name: str) -> type:
+    """The settings dataclass of a learned agent."""
+    if name == "ppo":
+        return PPOConfig
+    if name == "dt":
+        return DTConfig
+    if name in PRESETS:
+        return SACConfig
+    raise ValueError(f"unknown learned agent {name!r}; valid: {', '.join(LEARNED)}")
+
+
+def default_config(name: str, **overrides: Any):
+    """The agent's config: its class defaults, the baseline's own settings
+    (`PRESET_DEFAULTS`), then `overrides`."""
+    return config_class(name)(**{**PRESET_DEFAULTS.get(name, {}), **overrides})
+
+
+def check_agent(name: str) -> str:
+    """Return `name` if it is a known agent, else raise an error listing the valid ones."""
+    if name not in AGENTS:
+        raise ValueError(f"unknown agent {name!r}; valid agents: {', '.join(AGENTS)}")
+    return name
+
+
+# ---------------------------------------------------------------------- learned agents
+def build_encoder(name: str, obs_space: gym.spaces.Dict, config: SACConfig) -> torch.nn.Module:
+    """The scene encoder Phi of SAC-family preset `name` for an observation space (built
+    from torch's current generator: call inside `seeded_init`)."""
+    flags = PRESETS[name]
+    if flags["encoder"] == "cnn":
+        if BEV not in obs_space.spaces:
+            raise ValueError(f"agent {name!r} sees raster frames: the env needs `raster` set "
+                             f"(observation key {BEV!r})")
+        return ConvEncoder(int(obs_space[BEV].shape[0]), width=config.width, channels=config.cnn_channels)
+    state_cfg = state_config_from_space(obs_space)
+    if flags["encoder"] == "lstm":
+        return RecurrentSceneEncoder(state_cfg, width=config.width, hidden=config.lstm_hidden,
+                                     pos_scale=config.pos_scale, speed_scale=config.speed_scale)
+    return MultiStageTransformer(
+        state_cfg,
+        width=config.width,
+        heads=config.heads,
+        use_routes=flags["use_routes"],
+        use_ego_routes=flags["use_ego_routes"],
+        type_embedding_dim=config.type_embedding_dim,
+        pos_scale=config.pos_scale,
+        speed_scale=config.speed_scale,
+    )
+
+
+def build_agent(name: str, obs_space: gym.spaces.Dict, config=None, device: str | torch.device = "cpu",
+                seed: int = 0):
+    """A fresh learned agent `name` for an environment's observation space (`config`:
+    the agent's settings, `default_config(name)` if None). Its initial weights depend on
+    `seed` alone."""
+    if config is None:
+        config = default_config(name)
+    if name in PRESETS:
+        config = replace(config)  # the agent keeps its own copy
+        with seeded_init(seed):
+            encoder = build_encoder(name, obs_space, config)
+            cls = DrQAgent if PRESETS[name]["encoder"] == "cnn" else SACAgent
+            return cls(encoder, config, use_slt=PRESETS[name]["use_slt"], preset=name, device=device, seed=seed)
+    if name == "ppo":
+        if BEV not in obs_space.spaces:
+            raise ValueError("agent 'ppo' sees raster frames: build its env with `raster` set")
+        with seeded_init(seed):
+            encoder = ConvEncoder(obs_space[BEV].shape[0], width=config.encoder_width, channels=config.cnn_channels)
+        return PPOAgent(encoder, config.encoder_width, config, device, seed,
+                        obs_space=gym.spaces.Dict({BEV: obs_space[BEV]}))
+    if name == "dt":
+        return DTAgent(state_config_from_space(obs_space), config, device, seed)
+    raise ValueError(f"unknown learned agent {name!r}; valid: {', '.join(LEARNED)}")
+
+
+def build_learner(name: str, obs_space: gym.spaces.Dict, config, device: torch.device, seed: int) -> Learner:
+    """Agent `name` with the learning procedure it trains by, for the `Trainer`."""
+    if name == "dt":
+        raise ValueError("agent 'dt' learns offline from a dataset: `scenerep train --agent dt --dataset FILE`")
+    agent = build_agent(name, obs_space, config, device, seed)
+    if name == "ppo":
+        return OnPolicyLearner(agent, gym.spaces.Dict({BEV: obs_space[BEV]}))
+    return OffPolicyLearner(agent, obs_space, device, seed)
+
+
+def make_trainer(cfg: TrainConfig, agent_cfg, out: Path, resume: bool = False, progress: bool = True) -> Trainer:
+    """The `Trainer` of one run: its env (raster frames for the image agents), the learner
+    of agent `cfg.agent`, and the run folder `out` (resumed from its last checkpoint)."""
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
+    if cfg.agent in IMAGE_AGENTS and not cfg.raster:
+        cfg.raster = asdict(RasterConfig())
+    env = make_train_env(cfg)
+    try:
+        learner = build_learner(cfg.agent, env.observation_space, agent_cfg, device, cfg.seed)
+        return Trainer(cfg, learner, env, out, device, resume=resume, progress=progress)
+    except BaseException:
+        env.close()
+        raise
+
+
+# ---------------------------------------------------------------------- rule-based drivers
+def make_rule_based(name: str, env) -> RuleBasedDriver:
+    """A rule-based driver for `env` (it reads the env's lane graph and mission: its map)."""
+    if name not in RULE_BASED:
+        raise ValueError(
+            f"agent {name!r} is not rule-based; rule-based agents: {', '.join(RULE_BASED)} "
+            f"(learned agents are evaluated with `--run RUN`)"
+        )
+    inner = env.unwrapped
+    cls = GapAcceptanceDriver if name == "careful" else RuleBasedDriver
+    return cls(inner.backend.lane_graph, inner.backend.mission, RULE_BASED[name])

@@ -1,0 +1,116 @@
+"""Writing a run folder, the same for online and offline training:
+
+    config.json         the run's full settings (written at every start and resume)
+    progress.csv        one row every `log_every` steps (trimmed to the checkpoint on resume)
+    tensorboard/        the same scalars as TensorBoard events
+    checkpoints/last/   agent.pt (+ the replay buffer or rollout), swapped in atomically
+    checkpoints/best/   agent.pt of the best training window (online runs)
+
+Reading one back (a run's agent and env settings) is `scenerep.runs`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from scenerep.training.checkpoint import save_checkpoint
+
+
+def check_run_folder(out: Path, resume: bool) -> None:
+    """A fresh run needs a folder without a run in it; `--resume` needs one with a checkpoint."""
+    ckpt_dir = Path(out) / "checkpoints"
+    has_last = (ckpt_dir / "last").exists() or (ckpt_dir / "last.old").exists()
+    if resume and not has_last:
+        raise ValueError(f"--resume: no checkpoint in {ckpt_dir}; start without --resume")
+    if not resume and has_last:
+        raise ValueError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+
+
+def write_config(out: Path, config: Mapping[str, Any]) -> None:
+    """config.json of the run folder (created if needed)."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+
+
+def last_checkpoint_dir(ckpt_dir: Path) -> Path:
+    """`last`, or `last.old` if a run was killed between the two renames."""
+    d = ckpt_dir / "last"
+    return d if d.exists() else ckpt_dir / "last.old"
+
+
+def write_checkpoint_dir(ckpt_dir: Path, name: str, state: dict, config: dict, meta: dict,
+                         save_data: Callable[[Path], None] | None = None) -> None:
+    """Write checkpoint folder `ckpt_dir/name` completely (agent.pt, then `save_data`'s
+    files), then swap it in: a reader never sees a half-written one, and a kill between
+    the two renames leaves `name.old`, which loading falls back to."""
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    final, new, old = ckpt_dir / name, ckpt_dir / f"{name}.new", ckpt_dir / f"{name}.old"
+    shutil.rmtree(new, ignore_errors=True)
+    new.mkdir()
+    save_checkpoint(new / "agent.pt", state, config=config, meta=meta)
+    if save_data is not None:
+        save_data(new)
+    if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(final, old)
+    os.replace(new, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+class ProgressLog:
+    """progress.csv and the TensorBoard events of a run folder, written row by row.
+
+    A fresh run (`resume_step` 0) starts the file with `fields`; a resumed one drops the
+    rows logged after its checkpoint at `resume_step` (the resumed run logs those steps
+    again) and keeps the file's own columns (a run begun by older code may lack new ones).
+    """
+
+    def __init__(self, out: Path, fields: Sequence[str], resume_step: int = 0) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(out / "tensorboard"), purge_step=resume_step or None)
+        self.path = out / "progress.csv"
+        self.fields = tuple(fields)
+        if resume_step == 0 or not self.path.exists():
+            with open(self.path, "w", newline="") as f:
+                csv.writer(f).writerow(self.fields)
+        else:
+            self._trim(resume_step)
+
+    def log(self, step: int, row: Mapping[str, Any]) -> None:
+        """Append one row (missing columns as NaN) and its finite scalars as `train/<name>`."""
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow([row.get(k, math.nan) for k in self.fields])
+        for k, v in row.items():
+            if k != "step" and not (isinstance(v, float) and math.isnan(v)):
+                self.writer.add_scalar(f"train/{k}", v, step)
+
+    def scalar(self, tag: str, value: float, step: int) -> None:
+        """A TensorBoard scalar outside progress.csv (e.g. each episode's return)."""
+        self.writer.add_scalar(tag, value, step)
+
+    def close(self) -> None:
+        self.writer.close()
+
+    def _trim(self, step: int) -> None:
+        """Keep the header and the rows at or before `step`; rewritten atomically."""
+        with open(self.path, newline="") as f:
+            rows = list(csv.reader(f))
+        if not rows:
+            return
+        self.fields = tuple(rows[0])
+        step_col = rows[0].index("step")
+        kept = [r for r in rows[1:] if r and int(r[step_col]) <= step]
+        if len(kept) == len(rows) - 1:
+            return
+        tmp = self.path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            csv.writer(f).writerows([rows[0], *kept])
+        os.replace(tmp, self.path)
