@@ -1,0 +1,7 @@
+"""`python -m scenerep.cli`: the same as the `scenerep` command."""
+
+import sys
+
+from scenerep.cli import main
+
+sys.exit(main())
