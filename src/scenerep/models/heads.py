@@ -92,7 +92,8 @@ class GaussianActor(nn.Module):
         eps_BA = torch.randn(mean_BA.shape, generator=generator, device=mean_BA.device, dtype=mean_BA.dtype)
         u_BA = mean_BA + std_BA * eps_BA
         log_normal_BA = -0.5 * eps_BA.pow(2) - log_std_BA - _HALF_LOG_2PI
-        return torch.tanh(u_BA), squashed_log_prob(log_normal_BA, u_BA)
+        log_prob_B1 = squashed_log_prob(log_normal_BA, u_BA)  # before tanh(u): the graph's order
+        return torch.tanh(u_BA), log_prob_B1  # sets how backward sums u's gradients (bit-exact runs)
 
     def sample_pre_tanh(
         self, latent_BD: Tensor, generator: torch.Generator | None = None
