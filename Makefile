@@ -13,12 +13,12 @@ $(PY):
 	$(PIP) install --quiet --upgrade pip
 
 # torch is pinned and installed first: an unpinned torch would pull a multi-GB CUDA build.
-# The SMARTS extra (SUMO from the eclipse-sumo wheel) is installed so the tests cover the
-# smarts backend, with the versions frozen in constraints-smarts.txt; then a check says
-# which system libraries (apt-get) its headless sumo binary still lacks, if any.
+# The extras the tests cover are installed too: SMARTS (SUMO from the eclipse-sumo wheel, with
+# the versions frozen in constraints-smarts.txt), Ray Tune (sweeps) and rliable (reports);
+# then a check says which system libraries (apt-get) the headless sumo binary still lacks, if any.
 $(STAMP): $(PY) pyproject.toml constraints-smarts.txt
 	$(PIP) install --quiet torch==2.13.0
-	$(PIP) install --quiet -c constraints-smarts.txt -e '.[test,smarts]'
+	$(PIP) install --quiet -c constraints-smarts.txt -e '.[test,smarts,ray,report]'
 	-$(PY) -m scenerep.backends.smarts.runtime
 	touch $(STAMP)
 
@@ -36,5 +36,8 @@ demo: install
 bench: install
 	$(VENV)/bin/scenerep bench env
 
+# Removes the environment and caches only, never a run: the README's commands train into
+# runs/ (hours of work). To delete runs, do it by hand, e.g. `rm -rf runs/demo` (or `rm -rf runs`).
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build dist src/*.egg-info
+	find src tests scripts -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -21,7 +21,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("scenerep.agents",),
     ("scenerep.training",),
     ("scenerep.registry",),
-    ("scenerep.runs", "scenerep.collect", "scenerep.evaluation", "scenerep.demo"),
+    ("scenerep.runs", "scenerep.collect", "scenerep.evaluation", "scenerep.demo", "scenerep.sweep"),
     ("scenerep.analysis", "scenerep.bench"),
     ("scenerep.cli",),
 )

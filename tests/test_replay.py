@@ -176,3 +176,23 @@ def test_save_load_roundtrip(tmp_path):
     (tmp_path / "rb" / "replay.json").write_text("{}")
     with pytest.raises(ValueError, match="not a"):
         ReplayBuffer.load(tmp_path / "rb")
+
+
+def test_save_load_roundtrip_with_raster_frames(tmp_path):
+    """A buffer of uint8 raster frames (drq) loads back: before, its integer Box could not
+    take the unbounded limits and a DrQ run could never be resumed."""
+    import gymnasium as gym
+
+    from scenerep.scene.spaces import BEV, observation_space
+
+    space = gym.spaces.Dict({**observation_space(CFG).spaces, BEV: gym.spaces.Box(0, 255, (6, 8, 8), np.uint8)})
+    buf = ReplayBuffer(space, capacity=20, future_horizon=0, seed=1)
+    rng = np.random.default_rng(1)
+    for t in range(8):
+        obs = {**obs_of(0, t), BEV: rng.integers(0, 256, (6, 8, 8), dtype=np.uint8)}
+        nxt = {**obs_of(0, t + 1), BEV: rng.integers(0, 256, (6, 8, 8), dtype=np.uint8)}
+        buf.add(obs, np.zeros(2), 0.0, nxt, t == 7, False)
+    buf.save(tmp_path / "rb")
+    loaded = ReplayBuffer.load(tmp_path / "rb")
+    assert loaded.obs[BEV].dtype == np.uint8
+    assert torch.equal(buf.sample(4).obs[BEV], loaded.sample(4).obs[BEV])

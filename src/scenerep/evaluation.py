@@ -8,6 +8,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import shutil
 from pathlib import Path
 from typing import Any, Callable
 
@@ -58,6 +60,36 @@ def record_episode(env: ScenarioEnv, policy: Policy, index: int, traj_path: Path
     return result
 
 
+#: What an evaluation writes into its folder (and, to overwrite one, removes first).
+OUTPUTS = ("eval.json", "episodes.csv", "trajectories", "videos")
+
+
+def prepare_out_dir(out: Path, overwrite: bool) -> None:
+    """Make `out` ready for an evaluation's files before any episode runs: a folder
+    (created if missing) that is writable and holds no earlier evaluation, unless
+    `overwrite`, which removes the earlier one's `OUTPUTS` (and nothing else)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
+    if out.is_dir():
+        earlier = [name for name in OUTPUTS if (out / name).exists()]
+        if earlier and not overwrite:
+            raise ValueError(f"--out {out} holds an earlier evaluation ({', '.join(earlier)}); "
+                             "pass --overwrite to replace it, or choose another folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--out {out}: cannot create the folder ({exc.strerror})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: the folder is not writable")
+    for name in OUTPUTS:
+        path = out / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+
+
 def summarise(results: list[EpisodeResult], meta: dict[str, Any]) -> dict[str, Any]:
     """Rates over the episodes without a simulator error, with a Wilson interval."""
     ok = [r for r in results if r.outcome != "sim_error"]
@@ -92,14 +124,25 @@ def evaluate(
     env_kwargs: dict | None = None,
     progress: bool = True,
     run_info: dict[str, Any] | None = None,
+    overwrite: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a policy on episodes 0..episodes-1 of a split; write the result files.
 
     `seed` seeds the policy's own randomness (numpy and torch); the episodes themselves
     are fixed by the split. `run_info` (a trained agent's training seed, checkpoint and
     settings) goes into eval.json as `run`, so results can be grouped over seeds.
+    `out_dir` is checked before the first episode (`prepare_out_dir`): with `overwrite`
+    False a folder holding an earlier evaluation is an error (the CLI's default), else
+    the earlier one's files are removed, so no stale trajectory or video stays behind.
     """
     import torch
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if render < 0:
+        raise ValueError(f"render must be >= 0, got {render}")
+    if out_dir is not None:
+        prepare_out_dir(Path(out_dir), overwrite)
 
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -143,23 +186,28 @@ def evaluate(
 def evaluate_run(run: Path, checkpoint: str = "best", *, scenario: str | None = None, backend: str | None = None,
                  split: str = "test", episodes: int = 50, seed: int = 0, out_dir: Path | None = None,
                  render: int = 0, backend_overrides: dict | None = None, device: str = "auto",
-                 progress: bool = True) -> dict[str, Any]:
+                 progress: bool = True, frame_skip: int | None = None, overwrite: bool = True) -> dict[str, Any]:
     """Evaluate a training run's `best` or `last` checkpoint on the frame skip, state sizes,
     raster frames and traffic settings it was trained with (`backend_overrides` changes
-    the latter); scenario and backend default to the run's. eval.json names the run."""
+    the latter); scenario and backend default to the run's. eval.json names the run.
+    A `frame_skip` other than the run's is an error: the policy learned at its own."""
     make_policy, agent_name, run_cfg = load_run_policy(Path(run), checkpoint, device)
     env_kwargs = run_env_kwargs(run_cfg)
+    if frame_skip is not None and frame_skip != env_kwargs["frame_skip"]:
+        raise ValueError(f"--frame-skip {frame_skip} differs from run {run}'s frame skip {env_kwargs['frame_skip']}: "
+                         "a run is evaluated at the frame skip it learned with (leave --frame-skip out)")
     env_kwargs["backend_kwargs"].update(backend_overrides or {})
     run_info = {"seed": run_cfg["train"]["seed"], "checkpoint": run_cfg["checkpoint"],
                 "settings": flat_settings(run_cfg)}
     return evaluate(make_policy, scenario or run_cfg["env"]["scenario"], split, episodes, seed, out_dir,
-                    backend or run_cfg["env"]["backend"], render, agent_name, env_kwargs, progress, run_info)
+                    backend or run_cfg["env"]["backend"], render, agent_name, env_kwargs, progress, run_info,
+                    overwrite)
 
 
 def evaluate_rule_based(agent: str, scenario: str = "left_turn", *, backend: str = "highway", split: str = "test",
                         episodes: int = 50, seed: int = 0, out_dir: Path | None = None, render: int = 0,
                         frame_skip: int = 1, backend_kwargs: dict | None = None, n_neighbours: int | None = None,
-                        progress: bool = True) -> dict[str, Any]:
+                        progress: bool = True, overwrite: bool = True) -> dict[str, Any]:
     """Evaluate rule-based driver `agent` (rdm, careful); it observes `n_neighbours`
     neighbours (default: the driver's own, `RULE_BASED_NEIGHBOURS`)."""
     env_kwargs: dict[str, Any] = {"frame_skip": frame_skip, "backend_kwargs": dict(backend_kwargs or {})}
@@ -171,7 +219,7 @@ def evaluate_rule_based(agent: str, scenario: str = "left_turn", *, backend: str
         return make_rule_based(agent, env)
 
     return evaluate(make_policy, scenario, split, episodes, seed, out_dir, backend, render, agent, env_kwargs,
-                    progress)
+                    progress, overwrite=overwrite)
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:

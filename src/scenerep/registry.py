@@ -28,6 +28,7 @@ from scenerep.scene.spaces import BEV, state_config_from_space
 from scenerep.training.config import TrainConfig, resolve_device
 from scenerep.training.env_process import make_train_env
 from scenerep.training.learners import Learner, OffPolicyLearner, OnPolicyLearner
+from scenerep.training.run_folder import RunLock, check_run_folder
 from scenerep.training.trainer import Trainer
 
 #: Paper variants (Table V ablations) and the SAC baselines: which parts an agent has.
@@ -151,20 +152,31 @@ def build_learner(name: str, obs_space: gym.spaces.Dict, config, device: torch.d
     return OffPolicyLearner(agent, obs_space, device, seed)
 
 
-def make_trainer(cfg: TrainConfig, agent_cfg, out: Path, resume: bool = False, progress: bool = True) -> Trainer:
-    """The `Trainer` of one run: its env (raster frames for the image agents), the learner
-    of agent `cfg.agent`, and the run folder `out` (resumed from its last checkpoint)."""
+def make_trainer(cfg: TrainConfig, agent_cfg, out: Path, resume: bool = False, progress: bool = True,
+                 label: str | None = None) -> Trainer:
+    """The `Trainer` of one run: the run folder `out` checked and locked first (resumed
+    from its last checkpoint with `resume`), then its env (raster frames for the image
+    agents) and the learner of agent `cfg.agent`."""
+    out = Path(out)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
     if cfg.agent in IMAGE_AGENTS and not cfg.raster:
         cfg.raster = asdict(RasterConfig())
-    env = make_train_env(cfg)
+    if not out.exists():
+        check_run_folder(out, resume)  # --resume of no folder: fail before creating it
+    lock = RunLock(out)  # a second process on this folder fails here, before a simulator starts
     try:
-        learner = build_learner(cfg.agent, env.observation_space, agent_cfg, device, cfg.seed)
-        return Trainer(cfg, learner, env, out, device, resume=resume, progress=progress)
+        check_run_folder(out, resume)
+        env = make_train_env(cfg)
+        try:
+            learner = build_learner(cfg.agent, env.observation_space, agent_cfg, device, cfg.seed)
+            return Trainer(cfg, learner, env, out, device, resume=resume, progress=progress, lock=lock, label=label)
+        except BaseException:
+            env.close()
+            raise
     except BaseException:
-        env.close()
+        lock.release()
         raise
 
 

@@ -6,6 +6,7 @@ Writing one is `scenerep.training.run_folder`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any, Callable
@@ -20,6 +21,62 @@ from scenerep.scene.raster import RasterConfig
 from scenerep.scene.spaces import StateConfig
 from scenerep.training.checkpoint import load_checkpoint
 from scenerep.training.config import TrainConfig, resolve_device
+from scenerep.training.run_folder import POLICY_FILE, last_checkpoint_dir
+
+
+def read_json(path: Path) -> Any:
+    """A JSON file's content; broken JSON is a ValueError naming the file and the line."""
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a JSON text file (not UTF-8)") from None
+
+
+#: The `env` keys of a run's config.json that evaluation reads, with their JSON types.
+_ENV_KEYS: dict[str, type | tuple[type, ...]] = {"scenario": str, "backend": str, "frame_skip": int, "state": dict}
+
+
+def _check_env(env: Any, path: Path) -> None:
+    """The `env` section a run is evaluated on: present, with its keys of the right types."""
+    if not isinstance(env, dict):
+        raise ValueError(f"{path}: env must be a JSON object (the env the run trained on)")
+    for key, kind in _ENV_KEYS.items():
+        value = env.get(key)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise ValueError(f"{path}: env.{key} must be {'an integer' if kind is int else kind.__name__}, "
+                             f"got {json.dumps(value)}")
+    unknown = sorted(set(env["state"]) - {f.name for f in dataclasses.fields(StateConfig)})
+    if unknown:
+        raise ValueError(f"{path}: env.state has unknown StateConfig key(s) {', '.join(unknown)}")
+    for key in ("raster", "backend_kwargs"):
+        if env.get(key) is not None and not isinstance(env[key], dict):
+            raise ValueError(f"{path}: env.{key} must be a JSON object or null, got {json.dumps(env[key])}")
+
+
+def read_run_config(run: Path, missing: str) -> tuple[dict[str, Any], TrainConfig, Any]:
+    """A run folder's config.json, checked like every settings file: (the JSON, its
+    `TrainConfig`, its agent's config). `missing` is the error when there is none."""
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        raise ValueError(missing)
+    config = read_json(path)
+    if not isinstance(config, dict) or not isinstance(config.get("train"), dict):
+        raise ValueError(f"{path}: not a run config (no \"train\" section)")
+    train = TrainConfig.from_dict(config["train"], str(path), "train")
+    try:
+        cls = config_class(train.agent)
+    except ValueError as exc:
+        raise ValueError(f"{path}: train.agent: {exc}") from None
+    agent_cfg = cls.from_dict(config.get("agent"), str(path), "agent")
+    return config, train, agent_cfg
+
+
+def checkpoint_counters(run: Path) -> dict[str, Any]:
+    """The counters (`step`, `episodes`, ...) of a run folder's last checkpoint."""
+    ck = load_checkpoint(last_checkpoint_dir(Path(run) / "checkpoints") / "agent.pt")
+    return dict(ck.meta.get("counters") or {})
 
 
 def run_env_kwargs(config: dict) -> dict[str, Any]:
@@ -31,30 +88,49 @@ def run_env_kwargs(config: dict) -> dict[str, Any]:
 
 
 def load_agent(run: Path, which: str = "best", device: str = "auto") -> tuple[Any, dict]:
-    """The agent of a run folder's `best` (or `last`) checkpoint, and the run's config."""
+    """The agent of a run folder's `best` (or `last`) checkpoint, and the run's config.
+
+    Reads `checkpoints/<which>/agent.pt` (the full state) when the run still has it, else
+    the run's compact `policy.pt` (the networks that act, as committed under results/).
+    A run without a best window yet gives its last policy."""
     run = Path(run)
-    cfg_path = run / "config.json"
-    if not cfg_path.exists():
-        raise ValueError(f"{run} is not a training run (no config.json)")
-    config = json.loads(cfg_path.read_text())
-    d = run / "checkpoints" / which
-    if not (d / "agent.pt").exists():
-        if which == "best" and (run / "checkpoints" / "last" / "agent.pt").exists():
-            d = run / "checkpoints" / "last"  # no 20-episode window with a success yet
-        else:
-            raise ValueError(f"{run}: no '{which}' checkpoint (expected {d / 'agent.pt'})")
+    config, train, agent_cfg = read_run_config(run, f"{run} is not a training run (no config.json)")
+    _check_env(config.get("env"), run / "config.json")
     dev = resolve_device(device)
-    ck = load_checkpoint(d / "agent.pt", map_location=dev)
-    name = config["train"]["agent"]
-    agent_cfg = config_class(name).from_dict(config["agent"])
     env = config["env"]
     raster = env.get("raster")
     obs_space = env_observation_space(StateConfig(**env["state"]), RasterConfig(**raster) if raster else None)
-    agent = build_agent(name, obs_space, agent_cfg, dev, seed=config["train"]["seed"])
-    agent.load_state_dict(ck.state["agent"])
-    config["checkpoint"] = {"which": d.name, **{k: ck.meta["counters"][k] for k in ("step", "episodes", "best_success")
-                                                if k in ck.meta["counters"]}}
+    agent = build_agent(train.agent, obs_space, agent_cfg, dev, seed=train.seed)
+    found = [w for w in ((which, "last") if which == "best" else (which,))
+             if (run / "checkpoints" / w / "agent.pt").exists()]
+    if found:
+        ck = load_checkpoint(run / "checkpoints" / found[0] / "agent.pt", map_location=dev)
+        agent.load_state_dict(ck.state["agent"])
+        used, counters = found[0], ck.meta["counters"]
+    elif (run / POLICY_FILE).exists():
+        ck = load_checkpoint(run / POLICY_FILE, map_location=dev)
+        policies = ck.state["policies"]
+        options = [w for w in ((which, "last") if which == "best" else (which,)) if w in policies]
+        if not options:
+            raise ValueError(f"{run / POLICY_FILE} holds no '{which}' policy (it has: {', '.join(sorted(policies))})")
+        used, counters = options[0], ck.meta.get("checkpoints", {}).get(options[0], {})
+        agent.load_policy_state_dict(policies[used])
+    else:
+        raise ValueError(f"{run}: no '{which}' checkpoint (expected {run / 'checkpoints' / which / 'agent.pt'}) "
+                         f"and no {POLICY_FILE}")
+    config["checkpoint"] = {"which": used, **{k: counters[k] for k in ("step", "episodes", "best_success")
+                                              if k in counters}}
     return agent, config
+
+
+def load_policy(run: str | Path, which: str = "best", device: str = "auto") -> Policy:
+    """A trained run as a policy: `act(obs)` gives its deterministic action for one
+    observation of an env built with the run's settings (`run_env_kwargs(policy.config)`);
+    `reset()` before each episode. Read from `checkpoints/` or the compact `policy.pt`."""
+    agent, config = load_agent(Path(run), which, device)
+    policy = DTPolicy(agent) if config["train"]["agent"] == "dt" else RunPolicy(agent)
+    policy.config = config  # type: ignore[attr-defined]
+    return policy
 
 
 _LABEL_SECTIONS = ("train", "agent")
@@ -76,7 +152,8 @@ def run_settings(run: Path) -> dict[str, object]:
     cfg_path = Path(run) / "config.json"
     if not cfg_path.exists():
         return {}
-    return flat_settings(json.loads(cfg_path.read_text()))
+    config = read_json(cfg_path)
+    return flat_settings(config) if isinstance(config, dict) else {}
 
 
 class RunPolicy:
@@ -88,7 +165,7 @@ class RunPolicy:
     def reset(self) -> None:
         pass
 
-    def act(self, obs: dict[str, np.ndarray], info: dict) -> np.ndarray:
+    def act(self, obs: dict[str, np.ndarray], info: dict | None = None) -> np.ndarray:
         return self.agent.act(obs, deterministic=True)
 
 
@@ -102,10 +179,7 @@ def load_run_policy(run: Path, which: str, device: str) -> tuple[Callable[[Any],
 
 
 def saved_configs(run: Path) -> tuple[TrainConfig, Any]:
-    """The `TrainConfig` and agent settings a run folder was started with (to resume it)."""
-    cfg_path = Path(run) / "config.json"
-    if not cfg_path.exists():
-        raise ValueError(f"--resume: {run} holds no run (no config.json)")
-    saved = json.loads(cfg_path.read_text())
-    train = TrainConfig(**saved["train"])
-    return train, config_class(train.agent).from_dict(saved["agent"])
+    """The `TrainConfig` and agent settings a run folder was started with (to resume it),
+    checked as `read_run_config` does."""
+    _, train, agent_cfg = read_run_config(run, f"--resume: {run} holds no run (no config.json)")
+    return train, agent_cfg

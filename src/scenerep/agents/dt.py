@@ -11,14 +11,14 @@ import math
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from scenerep.agents.common import NonFiniteLossError
-from scenerep.config import DictConfig
+from scenerep.config import ONE_OR_MORE, POSITIVE, ZERO_OR_MORE, DictConfig, Range
 from scenerep.data.episodes import DTBatch
 from scenerep.envs.action import ACTION_DIM
 from scenerep.models.decision_transformer import STATE_ENCODERS, DecisionTransformer
@@ -61,16 +61,22 @@ class DTConfig(DictConfig):
     mst_heads: int = 2
     """Attention heads of the MST state encoder."""
 
+    LIMITS: ClassVar[dict[str, Range]] = {
+        **dict.fromkeys(("context", "embed_dim", "layers", "heads", "batch_size", "max_timestep", "flat_hidden",
+                         "mst_heads"), ONE_OR_MORE),
+        **dict.fromkeys(("lr", "grad_clip"), POSITIVE),
+        **dict.fromkeys(("weight_decay", "warmup_steps"), ZERO_OR_MORE),
+        "dropout": Range(0, 1, high_open=True),
+        "target_return": Range(),
+    }
+    """Valid range of each number field (checked on construction, and by the CLI's options)."""
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"state_encoder": STATE_ENCODERS}
+
     def __post_init__(self) -> None:
-        if self.state_encoder not in STATE_ENCODERS:
-            raise ValueError(f"unknown state_encoder {self.state_encoder!r}; choose from {STATE_ENCODERS}")
-        for name in ("context", "embed_dim", "layers", "heads", "batch_size", "max_timestep", "mst_heads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.check_fields()
         if self.embed_dim % self.heads:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by heads {self.heads}")
-        if self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+
 
 class DTAgent:
     """The Decision Transformer with its AdamW optimiser and warm-up schedule."""
@@ -173,6 +179,18 @@ class DTAgent:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.num_updates = int(state["num_updates"])
+
+    def policy_state_dict(self) -> dict[str, Any]:
+        """What acting needs (the model, its config and state sizes): a run's compact
+        policy file, without optimiser or schedule."""
+        return {"kind": "decision-transformer", "config": self.config.to_dict(),
+                "state_cfg": dataclasses.asdict(self.state_cfg), "model": self.model.state_dict()}
+
+    def load_policy_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Load `policy_state_dict()` (the optimiser keeps its fresh state)."""
+        if state.get("kind") != "decision-transformer":
+            raise ValueError(f"policy is not a Decision Transformer's (kind {state.get('kind')!r})")
+        self.model.load_state_dict(state["model"])
 
     @classmethod
     def from_state(cls, state: Mapping[str, Any], device: str | torch.device = "cpu") -> DTAgent:

@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -44,7 +44,7 @@ import torch
 from torch import Tensor, nn
 
 from scenerep.agents.common import NonFiniteLossError
-from scenerep.config import DictConfig
+from scenerep.config import FRACTION, ONE_OR_MORE, POSITIVE, ZERO_OR_MORE, DictConfig, Range
 from scenerep.data.rollout import RolloutBatch, RolloutBuffer
 from scenerep.envs.action import ACTION_DIM
 from scenerep.models.heads import GaussianActor, squashed_entropy, tanh_gaussian_log_prob
@@ -87,15 +87,24 @@ class PPOConfig(DictConfig):
     normalize_advantages: bool = True
     """Normalise advantages to zero mean, unit std over the rollout before the epochs."""
 
+    LIMITS: ClassVar[dict[str, Range]] = {
+        **dict.fromkeys(("rollout_steps", "epochs", "minibatch_size", "latent_dim", "encoder_width", "cnn_channels"),
+                        ONE_OR_MORE),
+        **dict.fromkeys(("lr", "grad_clip"), POSITIVE),
+        **dict.fromkeys(("entropy_coef", "value_coef"), ZERO_OR_MORE),
+        **dict.fromkeys(("gamma", "gae_lambda"), FRACTION),
+        "clip": Range(0, 1, low_open=True, high_open=True),
+        "log_std_min": Range(), "log_std_max": Range(),
+    }
+    """Valid range of each number field (checked on construction, and by the CLI's options)."""
+
     def __post_init__(self) -> None:
         self.cnn_channels = tuple(self.cnn_channels)
-        if len(self.cnn_channels) != 4 or min(self.cnn_channels) < 1:
+        self.check_fields()
+        if len(self.cnn_channels) != 4:
             raise ValueError(f"cnn_channels must be 4 positive channel counts, got {self.cnn_channels}")
-        for name in ("rollout_steps", "epochs", "minibatch_size", "latent_dim", "encoder_width"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 < self.clip < 1.0:
-            raise ValueError(f"clip must be in (0, 1), got {self.clip}")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(f"log_std_min ({self.log_std_min}) must be < log_std_max ({self.log_std_max})")
 
 
 # ---------------------------------------------------------------------- policy loss
@@ -303,14 +312,23 @@ class PPOAgent:
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.load_policy_state_dict(state)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.num_updates = int(state["num_updates"])
+
+    def policy_state_dict(self) -> dict[str, Any]:
+        """What acting needs (encoder, policy and value heads, config): a run's compact
+        policy file, without optimiser or RNG."""
+        return {"config": self.config.to_dict(), "models": {name: m.state_dict() for name, m in self.modules().items()}}
+
+    def load_policy_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Load `policy_state_dict()` (the optimiser keeps its fresh state)."""
         mods = self.modules()
         if set(state["models"]) != set(mods):
             raise ValueError(f"state has models {sorted(state['models'])}, agent has {sorted(mods)}")
         for name, m in mods.items():
             m.load_state_dict(state["models"][name])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.generator.set_state(state["generator"])
-        self.num_updates = int(state["num_updates"])
 
 
 def explained_variance(values_T: np.ndarray, returns_T: np.ndarray) -> float:

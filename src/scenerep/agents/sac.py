@@ -29,7 +29,7 @@ import copy
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch
@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 from scenerep.agents.augment import random_rotation
 from scenerep.agents.common import NonFiniteLossError
-from scenerep.config import DictConfig
+from scenerep.config import FRACTION, ONE_OR_MORE, POSITIVE, ZERO_OR_MORE, DictConfig, Range
 from scenerep.data.replay import ReplayBatch
 from scenerep.envs.action import ACTION_DIM
 from scenerep.models.heads import DoubleQHead, GaussianActor
@@ -129,26 +129,32 @@ class SACConfig(DictConfig):
     bf16_autocast: bool = False
     """Run encoder and heads under CPU bfloat16 autocast (AMX); losses stay float32."""
 
+    LIMITS: ClassVar[dict[str, Range]] = {
+        **dict.fromkeys(("width", "heads", "type_embedding_dim", "critic_hidden", "actor_hidden",
+                         "slt_projector_hidden", "batch_size", "buffer_size", "lstm_hidden", "drq_views",
+                         "cnn_channels"), ONE_OR_MORE),
+        **dict.fromkeys(("pos_scale", "speed_scale", "lr", "init_alpha", "grad_clip", "slt_lr_scale"), POSITIVE),
+        **dict.fromkeys(("slt_horizon", "warmup_steps", "image_pad"), ZERO_OR_MORE),
+        "gamma": FRACTION,
+        "tau": Range(0, 1, low_open=True),
+        "augment_max_angle": Range(0, math.pi),
+        "log_std_min": Range(), "log_std_max": Range(), "target_entropy": Range(),
+    }
+    """Valid range of each number field (checked on construction, and by the CLI's options)."""
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"slt_target": SLT_TARGETS}
+
     def __post_init__(self) -> None:
-        if self.width % self.heads != 0:
-            raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
-        if self.slt_horizon < 0:
-            raise ValueError(f"slt_horizon must be >= 0, got {self.slt_horizon}")
-        if self.slt_projector_batchnorm and self.batch_size * max(self.slt_horizon, 1) < 2:
-            raise ValueError("slt_projector_batchnorm needs batch_size x slt_horizon >= 2 rows for batch statistics")
-        if self.slt_target not in SLT_TARGETS:
-            raise ValueError(f"unknown slt_target {self.slt_target!r}; valid: {', '.join(SLT_TARGETS)}")
-        if not self.slt_lr_scale > 0:
-            raise ValueError(f"slt_lr_scale must be > 0, got {self.slt_lr_scale}")
-        if self.image_pad < 0:
-            raise ValueError(f"image_pad must be >= 0, got {self.image_pad}")
-        for name in ("batch_size", "buffer_size", "width", "heads", "lstm_hidden", "drq_views"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         self.critic_hidden = tuple(self.critic_hidden)
         self.actor_hidden = tuple(self.actor_hidden)
         self.cnn_channels = tuple(self.cnn_channels)
-        if len(self.cnn_channels) != 4 or min(self.cnn_channels) < 1:
+        self.check_fields()
+        if self.width % self.heads != 0:
+            raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
+        if self.slt_projector_batchnorm and self.batch_size * max(self.slt_horizon, 1) < 2:
+            raise ValueError("slt_projector_batchnorm needs batch_size x slt_horizon >= 2 rows for batch statistics")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(f"log_std_min ({self.log_std_min}) must be < log_std_max ({self.log_std_max})")
+        if len(self.cnn_channels) != 4:
             raise ValueError(f"cnn_channels must be 4 positive channel counts, got {self.cnn_channels}")
 
 
@@ -468,6 +474,26 @@ class SACAgent:
             self.log_alpha.copy_(state["log_alpha"])
         self.generator.set_state(state["generator"])
         self.num_updates = int(state["num_updates"])
+
+    #: The networks a compact policy file keeps: acting needs the encoder and the actor;
+    #: the critics are kept for analyses of the learned values (Q maps, PCA by Q).
+    POLICY_MODULES = ("encoder", "critic", "actor")
+
+    def policy_state_dict(self) -> dict[str, Any]:
+        """Encoder, critics and actor (no targets, SLT, optimisers or RNG): a run's compact
+        policy file, loadable with `weights_only`."""
+        mods = self.modules()
+        return {"preset": self.preset, "models": {name: mods[name].state_dict() for name in self.POLICY_MODULES}}
+
+    def load_policy_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Load `policy_state_dict()`; the target networks are set to the online ones."""
+        if state["preset"] != self.preset:
+            raise ValueError(f"policy is for preset {state['preset']!r}, agent is {self.preset!r}")
+        mods = self.modules()
+        for name in self.POLICY_MODULES:
+            mods[name].load_state_dict(state["models"][name])
+        self.target_encoder.load_state_dict(self.encoder.state_dict())
+        self.target_critic.load_state_dict(self.critic.state_dict())
 
     def parameters(self) -> Iterator[nn.Parameter]:
         """Every trainable tensor (online networks and log alpha)."""

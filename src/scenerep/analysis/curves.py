@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from scenerep.runs import run_settings
+
+if TYPE_CHECKING:
+    import numpy as np
 
 RATES = ("success_rate", "collision_rate", "stagnation_rate")
 
@@ -131,3 +135,66 @@ def window_table(runs: list[Path], window: int = 10_000, labels: list[str] | Non
         lines.append(f"| {lo // 1000}-{(lo + window) // 1000}k | " + " | ".join(cells) + " |")
         lo += window
     return "\n".join(lines)
+
+
+def curve_on_grid(data: dict[str, list[float]], metric: str, grid) -> np.ndarray:
+    """`metric` of one run's progress columns, linearly interpolated at the `grid` steps;
+    nan outside the steps the run logged (no extrapolation) and where it logged no value."""
+    import numpy as np
+
+    steps, y = np.asarray(data["step"], float), np.asarray(data[metric], float)
+    ok = ~np.isnan(y)
+    grid = np.asarray(grid, float)
+    if not ok.any():
+        return np.full(grid.shape, np.nan)
+    steps, y = steps[ok], y[ok]
+    out = np.interp(grid, steps, y)
+    out[(grid < steps[0]) | (grid > steps[-1])] = np.nan
+    return out
+
+
+def mean_curve(curves: list, min_runs: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, standard error (sample std / sqrt n; nan for one run) and run count at each
+    grid point of same-grid curves. A point counts only where all runs (or `min_runs` of
+    them) have a value, so the mean is not over fewer seeds at a stopped run's tail."""
+    import numpy as np
+
+    stack = np.vstack(curves)
+    valid = ~np.isnan(stack)
+    n = valid.sum(axis=0)
+    enough = n >= (len(curves) if min_runs is None else min_runs)
+    mean = np.where(enough, np.where(valid, stack, 0.0).sum(axis=0) / np.maximum(n, 1), np.nan)
+    var = (np.where(valid, stack - mean, 0.0) ** 2).sum(axis=0) / np.maximum(n - 1, 1)
+    se = np.where(enough & (n > 1), np.sqrt(var / np.maximum(n, 1)), np.nan)
+    return mean, se, n
+
+
+def plot_mean_curves(grid, curves: dict[str, tuple], out: Path, title: str,
+                     ylabel: str = "training success rate (last 20 episodes)") -> Path:
+    """One line per method (label -> (mean, se, n) on `grid`, from `mean_curve`), with a
+    ±1 standard-error band where there are two runs or more; writes a PNG (Fig. 8 style)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2 + 0.22 * len(curves)))
+    for label, (mean, se, _) in curves.items():
+        (line,) = ax.plot(grid, mean, label=label, lw=1.4)
+        band = ~np.isnan(se)
+        if band.any():
+            ax.fill_between(grid, np.where(band, mean - se, np.nan), np.where(band, mean + se, np.nan),
+                            color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_xlabel("agent steps")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1, frameon=False)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return out

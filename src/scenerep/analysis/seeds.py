@@ -11,7 +11,9 @@ aside); a group then holds one evaluation per seed.
 from __future__ import annotations
 
 import json
+import re
 import statistics
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,3 +131,98 @@ def seed_table(paths: list[Path]) -> str:
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+# --- For `scenerep report` (analysis.report): evaluations found in folders, named by method. ---
+
+#: An evaluation folder as the README's commands and the sweep engine name it: eval_<split>_<checkpoint>.
+_EVAL_FOLDER = re.compile(r"eval_(?P<split>[A-Za-z0-9]+)_(?P<checkpoint>best|last)")
+
+
+def folder_checkpoint(file: Path, split: str) -> str | None:
+    """The checkpoint an evaluation's folder name gives (RUN/eval_test_best/eval.json: best),
+    when the name's split is the eval.json's own; None otherwise. For the eval.json files
+    written before they recorded their checkpoint."""
+    m = _EVAL_FOLDER.fullmatch(Path(file).parent.name)
+    return m["checkpoint"] if m and m["split"] == split else None
+
+
+def settings_with_defaults(settings: dict[str, object]) -> dict[str, object]:
+    """A run's flat settings with the options its config predates at today's defaults
+    (as `read_seed_result` fills them), so older and newer runs compare key by key."""
+    return _with_defaults(dict(settings))
+
+
+def evaluation_result(file: Path, summary: dict, run: Path | None) -> SeedResult:
+    """One evaluation, already read, with its training seed, checkpoint and settings: from
+    eval.json's `run` block, else from `run` (the run folder the caller found it under:
+    RUN/eval_.../ or, in a sweep, TRIAL/run beside TRIAL/eval_.../) and the checkpoint its
+    folder name gives. Without either it is a rule-based agent's (seed None, no settings)."""
+    block = summary.get("run")
+    if isinstance(block, dict):
+        checkpoint = (block.get("checkpoint") or {}).get("which") or folder_checkpoint(file, summary["split"])
+        return SeedResult(Path(file), summary, block.get("seed"), checkpoint,
+                          _with_defaults(dict(block.get("settings") or {})))
+    if run is None:
+        return SeedResult(Path(file), summary, None, None, {})
+    settings = run_settings(run)
+    return SeedResult(Path(file), summary, settings.get("seed"), folder_checkpoint(file, summary["split"]),
+                      _with_defaults(settings))
+
+
+def _label_defaults(agent: str) -> dict[str, object]:
+    """Today's default flat settings of a learned agent (its preset's defaults included);
+    empty for a rule-based one."""
+    from dataclasses import asdict
+
+    from scenerep.registry import LEARNED, default_config
+    from scenerep.training.config import TrainConfig
+
+    if agent not in LEARNED:
+        return {}
+    return flat_settings({"train": asdict(TrainConfig()), "agent": asdict(default_config(agent))})
+
+
+def variant_labels(agent: str, settings: list[dict[str, object]], defaults: dict[str, object] | None = None,
+                   skip: tuple[str, ...] = ("backend",)) -> list[str]:
+    """One method name per settings dict of one agent: the agent, plus each setting that
+    differs between the dicts (`differing_settings`) and is not at its default, e.g.
+    `scenerep (init_alpha 0.1)`. Two dicts that differ get two names (where they differ,
+    at least one is off its default). `defaults` adds to today's (e.g. traffic keys:
+    "default"); `skip` names settings shown elsewhere (the backend: one table each)."""
+    differing = [k for k in differing_settings(settings) if k not in skip]
+    base = {**_label_defaults(agent), **(defaults or {})}
+    labels = []
+    for s in settings:
+        shown = [f"{k} {s[k]}" for k in differing if k in s and (k not in base or repr(s[k]) != repr(base[k]))]
+        labels.append(f"{agent} ({', '.join(shown)})" if shown else agent)
+    return labels
+
+
+def group_methods(results: list[SeedResult], method: Callable[[SeedResult], str]
+                  ) -> tuple[list[tuple[dict[str, object], list[SeedResult]]], list[tuple[SeedResult, SeedResult]]]:
+    """Evaluations grouped over seeds as `group_over_seeds` does, but keyed by method name
+    (`method(r)`: the agent and the settings that tell its variants apart), backend,
+    scenario, split and checkpoint; and a second evaluation of one seed in a group (the
+    same run, checkpoint and split evaluated twice) is set aside, not an error. Returns the
+    groups (each sorted by seed) and the (kept, dropped) pairs. Kept: the evaluation with
+    more episodes; on a tie, the first by path."""
+    groups: dict[tuple, dict[object, list[SeedResult]]] = {}
+    keys: dict[tuple, dict[str, object]] = {}
+    for r in sorted(results, key=lambda r: str(r.path)):
+        s = r.summary
+        key = {"method": method(r), "agent": s["agent"], "backend": s["backend"], "scenario": s["scenario"],
+               "split": s["split"], "checkpoint": r.checkpoint or "-"}
+        k = tuple(repr(v) for v in key.values())
+        keys[k] = key
+        groups.setdefault(k, {}).setdefault(r.seed, []).append(r)
+    out: list[tuple[dict[str, object], list[SeedResult]]] = []
+    duplicates: list[tuple[SeedResult, SeedResult]] = []
+    for k, by_seed in groups.items():
+        kept = []
+        for candidates in by_seed.values():  # in path order: max() keeps the first of equals
+            best = max(candidates, key=lambda r: r.summary["episodes"])
+            kept.append(best)
+            duplicates += [(best, r) for r in candidates if r is not best]
+        out.append((keys[k], sorted(kept, key=lambda r: (r.seed is None, r.seed or 0))))
+    return out, duplicates

@@ -8,16 +8,35 @@ import json
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Any, NoReturn
 
 from scenerep.backends import BACKENDS
 from scenerep.cli.options import (
     add_traffic_arguments,
     add_train_arguments,
     backend_kwargs_from_args,
+    checked,
     configs_from_args,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    resume_conflicts,
 )
+from scenerep.cli.report import add_parser as add_report_parser
+from scenerep.cli.sweep import add_parser as add_sweep_parser
+from scenerep.config import Range
 from scenerep.registry import check_agent, make_trainer
 from scenerep.scenarios.catalog import SCENARIOS, SPLITS, get_scenario
+from scenerep.training.checkpoint import CheckpointError
+from scenerep.training.config import DEVICES, TrainConfig
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors, `error: argument --steps: must be ...` (exit
+    status 2), like every other error of the CLI; the usage is left to --help."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
 
 
 def _scenario(name: str) -> str:
@@ -46,20 +65,23 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from scenerep.evaluation import evaluate_rule_based, evaluate_run, format_table
 
     out = Path(args.out) if args.out else None
-    common = dict(split=args.split, episodes=args.episodes, seed=args.seed, out_dir=out, render=args.render)
+    common = dict(split=args.split, episodes=args.episodes, seed=args.seed, out_dir=out, render=args.render,
+                  overwrite=args.overwrite)
     if args.run is not None:
+        if args.agent is not None:
+            raise ValueError(f"--agent {args.agent} and --run {args.run} both name the agent to evaluate; give one "
+                             "(--agent: a rule-based driver, --run: a trained run, whose agent it is)")
         if args.n_neighbours is not None:
-            print("error: --n-neighbours is for rule-based agents; a run's state sizes are its model's",
-                  file=sys.stderr)
-            return 2
+            raise ValueError("--n-neighbours is for rule-based agents; a run's state sizes are its model's")
         summary = evaluate_run(Path(args.run), args.checkpoint, scenario=args.scenario, backend=args.backend,
-                               backend_overrides=backend_kwargs_from_args(args), device=args.device, **common)
+                               backend_overrides=backend_kwargs_from_args(args), device=args.device,
+                               frame_skip=args.frame_skip, **common)
     else:
         if args.agent is None:
-            print("error: give --agent NAME (rule-based) or --run RUN (a trained agent)", file=sys.stderr)
-            return 2
+            raise ValueError("give --agent NAME (rule-based) or --run RUN (a trained agent)")
         summary = evaluate_rule_based(args.agent, args.scenario or "left_turn", backend=args.backend or "highway",
-                                      frame_skip=args.frame_skip, backend_kwargs=backend_kwargs_from_args(args),
+                                      frame_skip=1 if args.frame_skip is None else args.frame_skip,
+                                      backend_kwargs=backend_kwargs_from_args(args),
                                       n_neighbours=args.n_neighbours, **common)
     print(format_table(summary))
     if out is not None:
@@ -87,6 +109,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_table(args: argparse.Namespace) -> int:
     from scenerep.evaluation import markdown_table
+    from scenerep.runs import read_json
 
     paths = [Path(p) / "eval.json" if Path(p).is_dir() else Path(p) for p in args.paths]
     missing = [str(p) for p in paths if not p.exists()]
@@ -97,7 +120,7 @@ def cmd_table(args: argparse.Namespace) -> int:
 
         print(seed_table(paths))
         return 0
-    print(markdown_table([json.loads(p.read_text()) for p in paths]))
+    print(markdown_table([read_json(p) for p in paths]))
     return 0
 
 
@@ -142,14 +165,32 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    from scenerep.runs import saved_configs
+def _resume_configs(args: argparse.Namespace, out: Path) -> tuple[TrainConfig, Any]:
+    """The settings a run in `out` resumes with: its own, with `--steps` applied. An
+    option that differs from them, or a run already trained to its steps, is an error."""
+    from scenerep.runs import checkpoint_counters, saved_configs
+    from scenerep.training.run_folder import check_run_folder
 
+    train, agent_cfg = saved_configs(out)
+    conflicts = resume_conflicts(args, train, agent_cfg)
+    if conflicts:
+        raise ValueError(f"--resume: {'; '.join(conflicts)}: the run in {out} keeps the settings it was started "
+                         "with; leave these options out, or start a new run in another --out")
+    check_run_folder(out, resume=True)
+    done = int(checkpoint_counters(out).get("step", 0))
+    if args.steps is not None:
+        train.steps = args.steps  # a resumed run may be extended
+    if done >= train.steps:
+        trained = (f"{done} of {train.steps} steps" if args.steps is None else
+                   f"{done} steps, not fewer than --steps {args.steps}")
+        raise ValueError(f"{out} already trained {trained}; pass --steps N (> {done}) to train further")
+    return train, agent_cfg
+
+
+def cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.resume:
-        train, agent_cfg = saved_configs(out)
-        if args.steps is not None:
-            train.steps = args.steps  # a resumed run may be extended
+        train, agent_cfg = _resume_configs(args, out)
     else:
         train, agent_cfg = configs_from_args(args)
     if train.agent == "dt":
@@ -158,9 +199,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         return train_offline(train, agent_cfg, out, dataset=args.dataset, resume=args.resume)
     if args.dataset is not None:
         raise ValueError(f"--dataset is for agent 'dt' (offline); {train.agent!r} learns from the simulator")
-    c = make_trainer(train, agent_cfg, out, resume=args.resume).train()
-    print(f"trained {c.step} steps, {c.episodes} episodes in {c.wall_s / 60:.1f} min; "
-          f"best training success {max(c.best_success, 0):.2f} at step {c.best_step}; run in {out}")
+    from scenerep.training.trainer import TrainingInterrupted
+
+    try:
+        c = make_trainer(train, agent_cfg, out, resume=args.resume).train()
+    except TrainingInterrupted as exc:  # SIGINT / SIGTERM: `last` is written, say how to go on
+        print(exc, file=sys.stderr)
+        return exc.exit_code
+    best = (f"best training success {c.best_success:.2f} at step {c.best_step}" if c.best_step >= 0 else
+            "no best checkpoint yet (no 20-episode window of the policy's with a success)")
+    print(f"trained {c.step} steps, {c.episodes} episodes in {c.wall_s / 60:.1f} min; {best}; run in {out}")
     return 0
 
 
@@ -171,7 +219,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="scenerep", description=__doc__)
+    p = Parser(prog="scenerep", description=__doc__)
+    p.add_argument("--debug", action="store_true",
+                   help="show the traceback of an error (bad input, a refused file) instead of one line")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("scenarios", help="list the scenarios and backends")
@@ -184,18 +234,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--scenario", type=_scenario, help=f"one of: {', '.join(SCENARIOS)}")
     e.add_argument("--backend", choices=BACKENDS)
     e.add_argument("--split", default="test", choices=SPLITS)
-    e.add_argument("--episodes", type=int, default=50)
-    e.add_argument("--seed", type=int, default=0, help="seed of the agent's own randomness")
-    e.add_argument("--frame-skip", type=int, default=1, help="simulation steps per decision")
-    e.add_argument("--render", type=int, default=0, metavar="N", help="write N episode videos (GIF)")
-    e.add_argument("--flow-scale", type=float, default=None, help="multiply the scenario's traffic flows "
+    e.add_argument("--episodes", type=positive_int, default=50)
+    e.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the agent's own randomness")
+    e.add_argument("--frame-skip", type=positive_int, default=None,
+                   help="simulation steps per decision (default: 1; a run's own, which it must match)")
+    e.add_argument("--render", type=nonnegative_int, default=0, metavar="N", help="write N episode videos (GIF)")
+    e.add_argument("--flow-scale", type=positive_float, default=None, help="multiply the scenario's traffic flows "
                    "(default: 1, or the run's)")
     add_traffic_arguments(e)
-    e.add_argument("--n-neighbours", type=int, default=None,
+    e.add_argument("--n-neighbours", type=positive_int, default=None,
                    help="rule-based agents: observe this many nearest neighbours (default: rdm 5, "
                         "Table II; careful 12)")
-    e.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
-    e.add_argument("--out", help="folder for eval.json, episodes.csv, trajectories/, videos/")
+    e.add_argument("--device", default="auto", choices=DEVICES)
+    e.add_argument("--out", help="folder for eval.json, episodes.csv, trajectories/, videos/ (one that holds "
+                                 "an earlier evaluation needs --overwrite)")
+    e.add_argument("--overwrite", action="store_true",
+                   help="replace the earlier evaluation in --out: its eval.json, episodes.csv, trajectories/ "
+                        "and videos/ are removed first (nothing else in the folder)")
     e.set_defaults(func=cmd_evaluate)
 
     tb = sub.add_parser("table", help="Markdown table of evaluation results (eval.json files or their folders)")
@@ -210,13 +265,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scenario", type=_scenario, action="append",
                    help="scenario(s) for `bench env` (default: the paper's five)")
     b.add_argument("--backend", default="highway", choices=BACKENDS)
-    b.add_argument("--steps", type=int, default=300, help="steps per scenario for `bench env`")
-    b.add_argument("--flow-scale", type=float, default=1.0,
+    b.add_argument("--steps", type=positive_int, default=300, help="steps per scenario for `bench env`")
+    b.add_argument("--flow-scale", type=positive_float, default=1.0,
                    help="`bench env`: multiply the traffic flows (more vehicles on the road)")
-    b.add_argument("--frame-skip", type=int, default=1,
+    b.add_argument("--frame-skip", type=positive_int, default=1,
                    help="`bench env`: simulation steps per env step (the training runs use 3)")
-    b.add_argument("--threads", type=int, default=1,
-                   help="torch threads for `bench learner` (1, as the trainer uses by default)")
+    b.add_argument("--threads", type=nonnegative_int, default=1,
+                   help="torch threads for `bench learner` (1, as the trainer uses by default; 0: torch's)")
     b.add_argument("--scenerep-only", action="store_true",
                    help="`bench learner`: skip the per-baseline rows (SAC-LSTM, DrQ, PPO, DT; about 2 min)")
     b.add_argument("--json", help="also write the numbers to this JSON file")
@@ -228,23 +283,24 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render-state", help="write the raster frames image agents see, as PNGs")
     r.add_argument("--scenario", type=_scenario, default="left_turn")
     r.add_argument("--split", default="test", choices=SPLITS)
-    r.add_argument("--episode", type=int, default=0)
+    r.add_argument("--episode", type=nonnegative_int, default=0)
     r.add_argument("--agent", default="rdm", choices=("rdm", "careful"), help="who drives meanwhile")
-    r.add_argument("--steps", type=int, default=30, help="agent steps to run")
-    r.add_argument("--every", type=int, default=10, help="write a PNG every this many steps")
-    r.add_argument("--frame-skip", type=int, default=3)
-    r.add_argument("--size", type=int, default=None, help="pixels per side (default 80)")
-    r.add_argument("--resolution", type=float, default=None, help="metres per pixel (default 0.4)")
-    r.add_argument("--frames", type=int, default=None, help="stacked frames (default 3)")
+    r.add_argument("--steps", type=positive_int, default=30, help="agent steps to run")
+    r.add_argument("--every", type=positive_int, default=10, help="write a PNG every this many steps")
+    r.add_argument("--frame-skip", type=positive_int, default=3)
+    r.add_argument("--size", type=checked(int, Range(8)), default=None, help="pixels per side (default 80)")
+    r.add_argument("--resolution", type=positive_float, default=None, help="metres per pixel (default 0.4)")
+    r.add_argument("--frames", type=positive_int, default=None, help="stacked frames (default 3)")
     r.add_argument("--out", default="runs/render_state")
     r.set_defaults(func=cmd_render_state)
 
     c = sub.add_parser("collect", help="record successful episodes of a trained run (Decision Transformer data)")
     c.add_argument("--run", required=True, help="a training run folder (its best checkpoint drives)")
-    c.add_argument("--episodes", type=int, default=500, help="successful episodes to keep")
-    c.add_argument("--max-attempts", type=int, default=None, help="give up after this many episodes (default 20x)")
+    c.add_argument("--episodes", type=positive_int, default=500, help="successful episodes to keep")
+    c.add_argument("--max-attempts", type=positive_int, default=None,
+                   help="give up after this many episodes (default 20x)")
     c.add_argument("--split", default="train", choices=SPLITS)
-    c.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    c.add_argument("--device", default="auto", choices=DEVICES)
     c.add_argument("--out", required=True, help="dataset file (.npz)")
     c.add_argument("--resume", action="store_true", help="continue the unfinished collection in OUT.partial.npz")
     c.set_defaults(func=cmd_collect)
@@ -253,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("runs", nargs="+", help="run folders (with progress.csv)")
     pl.add_argument("--metric", action="append", default=None,
                     help="progress.csv column (repeatable; default: success, collision, stagnation rates)")
-    pl.add_argument("--smooth", type=int, default=5, help="moving average over this many log rows")
+    pl.add_argument("--smooth", type=positive_int, default=5, help="moving average over this many log rows")
     pl.add_argument("--label", action="append", default=None,
                     help="legend label of a run (repeat once per run, in order; default: agent, scenario, "
                          "seed and the settings that differ between the runs)")
@@ -263,22 +319,37 @@ def build_parser() -> argparse.ArgumentParser:
     pg = sub.add_parser("progress", help="training progress of run folders per window of steps, as a markdown "
                                          "table (success / collision / stagnation %%, alpha, entropy)")
     pg.add_argument("runs", nargs="+", help="run folders (with progress.csv)")
-    pg.add_argument("--window", type=int, default=10_000, help="agent steps per row")
+    pg.add_argument("--window", type=positive_int, default=10_000, help="agent steps per row")
     pg.add_argument("--label", action="append", default=None, help="column label of a run (once per run, in order)")
     pg.set_defaults(func=cmd_progress)
 
     d = sub.add_parser("demo", help="short training + test evaluation + a rendered episode")
     d.add_argument("--out", default="runs/demo")
     d.set_defaults(func=cmd_demo)
+    add_sweep_parser(sub)
+    add_report_parser(sub)
     return p
 
 
+def _one_line(exc: Exception) -> str:
+    """An error as one line: an OSError as `FILE: reason`, others with newlines folded."""
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    return " ".join(str(exc).split())
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Bad input (ValueError), a refused checkpoint (CheckpointError)
+    and a file that cannot be read or written (OSError) are one line `error: ...` and
+    exit status 2; any other exception is a bug and keeps its traceback (as do these
+    with --debug). Bad options exit 2 from argparse, with the same one-line form."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (ValueError, CheckpointError, OSError) as exc:
+        if args.debug:
+            raise
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2
 
 

@@ -64,6 +64,15 @@ class ReplayBatch(NamedTuple):
     """[B, T_f+1] bool: s_{t+k} belongs to the same episode (slots 0 and 1 always True)."""
 
 
+def _unbounded_box(shape: tuple[int, ...], dtype: np.dtype) -> gym.spaces.Box:
+    """A Box of `shape` and `dtype` with the widest bounds the dtype has (the buffer only
+    needs shapes and dtypes; integer Boxes, e.g. uint8 raster frames, cannot take inf)."""
+    if np.issubdtype(dtype, np.integer):
+        info = np.iinfo(dtype)
+        return gym.spaces.Box(info.min, info.max, shape, dtype)
+    return gym.spaces.Box(-np.inf, np.inf, shape, dtype)
+
+
 def _space_of(obs_space: gym.spaces.Dict | StateConfig) -> gym.spaces.Dict:
     return observation_space(obs_space) if isinstance(obs_space, StateConfig) else obs_space
 
@@ -309,12 +318,8 @@ class ReplayBuffer:
             raise ValueError(f"cannot read replay meta in {directory}: {e}") from e
         if meta.get("format") != FORMAT or meta.get("version") != FORMAT_VERSION:
             raise ValueError(f"{directory}/replay.json is not a {FORMAT} v{FORMAT_VERSION} file")
-        space = gym.spaces.Dict(
-            {
-                k: gym.spaces.Box(-np.inf, np.inf, tuple(meta["obs_shapes"][k]), np.dtype(meta["obs_dtypes"][k]))
-                for k in meta["obs_shapes"]
-            }
-        )
+        space = gym.spaces.Dict({k: _unbounded_box(tuple(meta["obs_shapes"][k]), np.dtype(meta["obs_dtypes"][k]))
+                                 for k in meta["obs_shapes"]})
         buf = cls(space, meta["capacity"], meta["future_horizon"], meta["action_dim"], device)
         try:
             with np.load(directory / "replay.npz", allow_pickle=False) as data:

@@ -8,6 +8,7 @@ backend's module and in the README.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 
@@ -182,6 +183,22 @@ def driver_range_fields() -> tuple[str, ...]:
     return tuple(f.name for f in fields(DriverDistribution) if f.name != "sigma")
 
 
+#: Bounds (low, high; None: unbounded) of the values of each driver setting: the
+#: probabilities and 0..1 parameters, speed factors and gaps that cannot be negative.
+DRIVER_BOUNDS: dict[str, tuple[float, float | None]] = {
+    "speed_factor": (0.0, None), "min_gap": (0.0, None), "sigma": (0.0, None),
+    **dict.fromkeys(("imperfection", "lc_impatience", "cooperativeness", "ignore_foe_prob", "junction_impatience"),
+                    (0.0, 1.0)),
+}
+
+
+def _check_bounds(name: str, values: Sequence[float], given: object) -> None:
+    low, high = DRIVER_BOUNDS[name]
+    if not all(math.isfinite(v) and v >= low and (high is None or v <= high) for v in values):
+        bounds = f"in [{low:g}, {high:g}]" if high is not None else f">= {low:g}"
+        raise ValueError(f"driver setting {name!r} takes values {bounds}, got {given!r}")
+
+
 def with_drivers(spec: ScenarioSpec, split: str, drivers: Mapping[str, Sequence[float] | float]) -> ScenarioSpec:
     """`spec` with some of `split`'s driver distribution replaced, for calibration sweeps.
 
@@ -196,10 +213,12 @@ def with_drivers(spec: ScenarioSpec, split: str, drivers: Mapping[str, Sequence[
         if name == "sigma":
             if isinstance(value, Sequence) or float(value) < 0.0:
                 raise ValueError(f"driver setting 'sigma' takes one number >= 0, got {value!r}")
+            _check_bounds(name, [float(value)], value)
             changes[name] = float(value)
         elif name in ranges:
             if not isinstance(value, Sequence) or len(value) != 2 or float(value[0]) > float(value[1]):
                 raise ValueError(f"driver setting {name!r} takes a range (low, high) with low <= high, got {value!r}")
+            _check_bounds(name, [float(v) for v in value], value)
             changes[name] = (float(value[0]), float(value[1]))
         else:
             raise ValueError(f"unknown driver setting {name!r}; valid: {', '.join((*ranges, 'sigma'))}")

@@ -18,7 +18,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pickle
 import random
+import re
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -141,8 +143,18 @@ def load_checkpoint(
         raise CheckpointError(f"checkpoint {path} is truncated or corrupt ({e})") from e
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # UnpicklingError for disallowed objects, RuntimeError for damage
-        raise CheckpointError(f"{path} could not be loaded safely (weights_only): {e}") from e
+    except pickle.UnpicklingError as e:
+        # torch's message advises retrying with the unsafe loader: never offered here, and
+        # not chained either (a --debug traceback would repeat it).
+        found = re.search(r"GLOBAL ([\w.]+)", str(e))
+        what = f" (e.g. {found.group(1)})" if found else ""
+        raise CheckpointError(
+            f"{path} holds objects other than tensors and plain data{what}; refused unrun by the "
+            "safe loader (torch.load weights_only): a scenerep checkpoint never holds any"
+        ) from None
+    except Exception as e:  # RuntimeError and others for a damaged archive
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"checkpoint {path} is damaged: {reason}") from e
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a scenerep checkpoint: missing '{FORMAT}' header")
     if payload.get("version") != FORMAT_VERSION:

@@ -3,16 +3,25 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
+from typing import ClassVar
 
 import torch
 
+from scenerep.backends import BACKENDS
+from scenerep.config import ONE_OR_MORE, ZERO_OR_MORE, DictConfig, Range
+from scenerep.scenarios.catalog import SCENARIOS
+from scenerep.scene.raster import RasterConfig
 from scenerep.scene.spaces import StateConfig
+
+DEVICES = ("auto", "cpu", "cuda")
+"""Valid `TrainConfig.device` (and `--device`) values."""
 
 
 @dataclass
-class TrainConfig:
-    """One training run (the learner's own settings: `SACConfig`, `PPOConfig`, `DTConfig`)."""
+class TrainConfig(DictConfig):
+    """One training run (the learner's own settings: `SACConfig`, `PPOConfig`, `DTConfig`).
+    Its agent name is checked by `scenerep.registry`, which knows the agents."""
 
     agent: str = "scenerep"
     """Preset: scenerep, mst, mst-no-ego-routes, mst-no-routes, slt-no-routes."""
@@ -44,6 +53,23 @@ class TrainConfig:
     raster: dict = field(default_factory=dict)
     """Raster frames for image agents (RasterConfig fields); they get the defaults if empty."""
 
+    LIMITS: ClassVar[dict[str, Range]] = {
+        **dict.fromkeys(("steps", "frame_skip", "log_every", "checkpoint_every"), ONE_OR_MORE),
+        **dict.fromkeys(("seed", "threads"), ZERO_OR_MORE),
+    }
+    """Valid range of each number field (checked on construction, and by the CLI's options)."""
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"scenario": tuple(SCENARIOS), "backend": BACKENDS,
+                                                      "device": DEVICES}
+
+    def __post_init__(self) -> None:
+        self.check_fields()
+        for name, cls in (("state", StateConfig), ("raster", RasterConfig)):
+            known = {f.name for f in fields(cls)}
+            unknown = sorted(set(getattr(self, name)) - known)
+            if unknown:
+                raise ValueError(f"{name} has unknown {cls.__name__} key(s) {', '.join(unknown)}; "
+                                 f"valid: {', '.join(sorted(known))}")
+
 
 def resolve_device(name: str) -> torch.device:
     """`auto` picks CUDA when available; asking for CUDA without one is an error."""
@@ -51,6 +77,6 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: no CUDA device is available here; use cpu or auto")
-    if name not in ("cpu", "cuda"):
-        raise ValueError(f"unknown device {name!r}; valid: auto, cpu, cuda")
+    if name not in DEVICES:
+        raise ValueError(f"unknown device {name!r}; valid: {', '.join(DEVICES)}")
     return torch.device(name)

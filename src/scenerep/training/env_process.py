@@ -5,21 +5,44 @@ Python's GIL most of the time (measured: one core busy, 13-15 steps/s on left_tu
 worker process runs `ScenarioEnv` and answers `reset`/`step` over a pipe; the trainer sends
 an action, updates, then collects the step: the same order of operations every time, so
 runs stay reproducible.
+
+Errors reach the trainer as they would without the worker: a `ValueError` in the worker
+(a bad setting, also while building the env) is raised again as a `ValueError` with its
+message, anything else as a `RuntimeError` carrying the worker's traceback, and a worker
+that dies without answering as a `RuntimeError` naming its exit code. The worker ignores
+SIGINT: a Ctrl-C in a terminal reaches the whole process group, and the trainer, not the
+worker, decides when to stop (it finishes the step in flight and closes the worker).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import traceback
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from scenerep.envs.scenario_env import ScenarioEnv
-from scenerep.training.config import TrainConfig
+
+if TYPE_CHECKING:  # not imported at run time: the worker then starts without torch (2 s less)
+    from scenerep.training.config import TrainConfig
+
+
+def _error(exc: BaseException) -> dict[str, Any]:
+    """What the trainer needs to raise `exc` again: its type, message and traceback."""
+    return {"type": type(exc).__name__, "message": str(exc), "value_error": isinstance(exc, ValueError),
+            "traceback": traceback.format_exc()}
 
 
 def _worker(conn, env_kwargs: dict[str, Any]) -> None:
-    env = ScenarioEnv(**env_kwargs)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    env: ScenarioEnv | None = None
     try:
+        try:
+            env = ScenarioEnv(**env_kwargs)
+        except Exception as exc:  # a bad setting: answer the first command with it, then end
+            conn.recv()
+            conn.send((False, _error(exc)))
+            return
         while True:
             cmd, args = conn.recv()
             try:
@@ -36,11 +59,12 @@ def _worker(conn, env_kwargs: dict[str, Any]) -> None:
                 else:
                     raise ValueError(f"unknown command {cmd!r}")
             except Exception as exc:  # report it to the trainer, which raises it there
-                conn.send((False, f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+                conn.send((False, _error(exc)))
             else:
                 conn.send((True, result))
     except (EOFError, ConnectionError):  # the trainer is gone (killed) mid-receive or -send: end quietly
-        env.close()
+        if env is not None:
+            env.close()
 
 
 class EnvProcess:
@@ -52,16 +76,45 @@ class EnvProcess:
         self._proc = ctx.Process(target=_worker, args=(child, env_kwargs), daemon=True)
         self._proc.start()
         child.close()
-        self.observation_space, self.action_space, self._config = self._call("describe")
+        try:
+            self.observation_space, self.action_space, self._config = self._call("describe")
+        except BaseException:
+            self.close()
+            raise
+
+    def _gone(self) -> RuntimeError:
+        """The error for a worker that stopped answering (it crashed or was killed)."""
+        self._proc.join(timeout=5)
+        code = self._proc.exitcode
+        if code is None:
+            how = "closed its pipe"
+        elif code < 0:
+            how = f"was killed by signal {signal.Signals(-code).name}"
+        else:
+            how = f"exited with code {code}"
+        return RuntimeError(f"the simulator process {how} without answering; train with --no-overlap "
+                            f"to run the simulator in the training process and see the error there")
+
+    def _send(self, msg: tuple) -> None:
+        try:
+            self._conn.send(msg)
+        except (EOFError, OSError):
+            raise self._gone() from None
 
     def _recv(self) -> Any:
-        ok, result = self._conn.recv()
+        try:
+            ok, result = self._conn.recv()
+        except (EOFError, OSError):
+            raise self._gone() from None
         if not ok:
-            raise RuntimeError(f"simulator process failed: {result}")
+            if result["value_error"]:  # a bad setting: the same one-line error as without the worker
+                raise ValueError(result["message"])
+            raise RuntimeError(f"simulator process failed: {result['type']}: {result['message']}\n"
+                               f"simulator process traceback:\n{result['traceback']}")
         return result
 
     def _call(self, cmd: str, *args: Any) -> Any:
-        self._conn.send((cmd, args))
+        self._send((cmd, args))
         return self._recv()
 
     def config(self) -> dict:
@@ -71,7 +124,7 @@ class EnvProcess:
         return self._call("reset", seed)
 
     def step_async(self, action) -> None:
-        self._conn.send(("step", (action,)))
+        self._send(("step", (action,)))
 
     def step_wait(self):
         return self._recv()
@@ -84,11 +137,12 @@ class EnvProcess:
         if self._proc.is_alive():
             try:
                 self._call("close")
-            except (EOFError, OSError, RuntimeError):
+            except (EOFError, OSError, RuntimeError, ValueError):
                 pass
             self._proc.join(timeout=10)
             if self._proc.is_alive():
                 self._proc.kill()
+                self._proc.join(timeout=10)
         self._conn.close()
 
 

@@ -155,7 +155,10 @@ class OnPolicyLearner:
         self.agent.load_state_dict(state["agent"])
 
     def save_data(self, directory: Path) -> None:
-        """The unfinished rollout, so a resumed run continues it."""
+        """The unfinished rollout, so a resumed run continues it (also mid-episode: the
+        trainer saves only between a step's `store` and the next `act`)."""
+        if self._pending is not None:
+            raise RuntimeError("checkpoint between act() and store(): the pending step would be lost")
         self.rollout.save(directory)
 
     def load_data(self, directory: Path) -> None:

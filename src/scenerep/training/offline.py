@@ -35,6 +35,7 @@ from scenerep.training.run_folder import (
     last_checkpoint_dir,
     write_checkpoint_dir,
     write_config,
+    write_policy_file,
 )
 
 FIELDS = ("step", "loss_action", "lr", "steps_per_s", "wall_s")
@@ -99,6 +100,7 @@ def train_offline(train: TrainConfig, cfg: DTConfig, out: Path, dataset: str | P
     def save() -> None:
         state_ = {"agent": agent.state_dict(), "rng": {"bit_generator": json.dumps(rng.bit_generator.state)}}
         write_checkpoint_dir(ckpt_dir, "last", state_, config, {"counters": asdict(c), "kind": "last"})
+        write_policy_file(out, "last", agent.policy_state_dict(), config, asdict(c))
 
     t_start = time.perf_counter() - c.wall_s
     t_last, step_last = time.perf_counter(), c.step

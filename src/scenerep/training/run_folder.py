@@ -1,10 +1,14 @@
 """Writing a run folder, the same for online and offline training:
 
     config.json         the run's full settings (written at every start and resume)
+    train.lock          held (flock) by the process training in the folder; holds its pid
     progress.csv        one row every `log_every` steps (trimmed to the checkpoint on resume)
     tensorboard/        the same scalars as TensorBoard events
     checkpoints/last/   agent.pt (+ the replay buffer or rollout), swapped in atomically
     checkpoints/best/   agent.pt of the best training window (online runs)
+    policy.pt           the compact policy file: the best and the last policies (networks
+                        needed to act and the critics, no optimiser or replay) with the
+                        config; what a finished run keeps and commits
 
 Reading one back (a run's agent and env settings) is `scenerep.runs`.
 """
@@ -12,15 +16,16 @@ Reading one back (a run's agent and env settings) is `scenerep.runs`.
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import math
 import os
 import shutil
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
-from scenerep.training.checkpoint import save_checkpoint
+from scenerep.training.checkpoint import load_checkpoint, save_checkpoint
 
 
 def check_run_folder(out: Path, resume: bool) -> None:
@@ -31,6 +36,56 @@ def check_run_folder(out: Path, resume: bool) -> None:
         raise ValueError(f"--resume: no checkpoint in {ckpt_dir}; start without --resume")
     if not resume and has_last:
         raise ValueError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+
+
+LOCK_NAME = "train.lock"
+
+
+class RunLock:
+    """An exclusive `flock` on `out/train.lock` while a process trains in `out`, so that a
+    second `train` or `--resume` on the same folder fails at once instead of two writers
+    interleaving checkpoints and progress rows. The OS drops the lock when its holder
+    dies, so a lock left by a killed run is simply taken over. The file is never removed
+    (removing it would let two processes lock two different files of the same name)."""
+
+    def __init__(self, out: Path) -> None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        self.path = out / LOCK_NAME
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise ValueError(f"{out} is in use by another training process (pid {holder}); "
+                             f"wait for it to finish or stop it") from None
+        except BaseException:
+            os.close(fd)
+            raise
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd: int | None = fd
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self) -> None:
+        """Unlock (closing the file drops the flock); safe to call more than once."""
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def __del__(self) -> None:
+        if hasattr(self, "_fd"):  # not when __init__ failed
+            self.release()
 
 
 def write_config(out: Path, config: Mapping[str, Any]) -> None:
@@ -62,6 +117,24 @@ def write_checkpoint_dir(ckpt_dir: Path, name: str, state: dict, config: dict, m
         os.replace(final, old)
     os.replace(new, final)
     shutil.rmtree(old, ignore_errors=True)
+
+
+POLICY_FILE = "policy.pt"
+
+
+def write_policy_file(out: Path, which: str, policy_state: dict, config: dict, counters: Mapping[str, Any]) -> None:
+    """Put the `which` (best / last) policy into `out/policy.pt`, keeping the other one it
+    holds; written atomically (weights_only-loadable, no RNG, no optimiser)."""
+    path = Path(out) / POLICY_FILE
+    policies: dict[str, Any] = {}
+    trained: dict[str, Any] = {}
+    if path.exists():
+        old = load_checkpoint(path)
+        policies, trained = dict(old.state["policies"]), dict(old.meta.get("checkpoints", {}))
+    policies[which] = policy_state
+    trained[which] = {k: counters[k] for k in ("step", "episodes", "best_success") if k in counters}
+    save_checkpoint(path, {"policies": policies}, config=config, meta={"kind": "policy", "checkpoints": trained},
+                    include_rng=False)
 
 
 class ProgressLog:

@@ -7,6 +7,13 @@ Checkpoints are written at episode boundaries; `resume=True` continues from the 
 (models, optimisers, alpha, replay buffer, RNG states and counters), and with one torch
 thread on CPU ends with exactly the parameters of an uninterrupted run.
 
+SIGINT or SIGTERM stops a run cleanly: the agent step under way is finished, `last` is
+written and `train` raises `TrainingInterrupted`. Mid-episode, the checkpoint holds the
+episode's actions so far (`PartialEpisode`); resuming resets the env to that episode and
+replays them without the learner (the simulator is deterministic given the episode seed
+and the actions), so the run continues at the same observation, exactly as if never
+stopped. A run folder is locked (`run_folder.RunLock`) while a trainer works in it.
+
 With `overlap` (default) the simulator runs in a worker process and steps while the
 learner updates, so the two cores work at once (`env_process.py`). The update at step t
 then samples the buffer as it was before transition t is added; the order of every
@@ -18,13 +25,17 @@ them from names); the run folder is written by `training.run_folder`.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 import scenerep
@@ -38,15 +49,57 @@ from scenerep.training.env_process import EnvProcess
 from scenerep.training.learners import Learner
 from scenerep.training.run_folder import (
     ProgressLog,
+    RunLock,
     check_run_folder,
     last_checkpoint_dir,
     write_checkpoint_dir,
     write_config,
+    write_policy_file,
 )
 
 EPISODES_PER_SEED = 1_000_000
 WINDOW = 20  # episodes over which training success rates are measured (the paper's)
 RATE_FIELDS = ("step", "episodes", "success_rate", "collision_rate", "stagnation_rate", "off_route_rate")
+
+
+@dataclass
+class PartialEpisode:
+    """The episode under way when a run was interrupted, to be replayed on resume."""
+
+    seed: int
+    """Its `env.reset` seed (episode index `episodes` of the run)."""
+    start_step: int
+    """The agent step it began at."""
+    ep_return: float
+    """Its return so far."""
+    actions: list[list[float]]
+    """The actions taken in it so far (float32 values, exact in JSON)."""
+    obs_digest: str
+    """SHA-256 of the observation after the last of them: the replay must reach it."""
+
+
+def obs_digest(obs: dict[str, np.ndarray]) -> str:
+    """A fingerprint of an observation (keys, dtypes, shapes and bytes)."""
+    h = hashlib.sha256()
+    for k in sorted(obs):
+        v = np.ascontiguousarray(obs[k])
+        h.update(f"{k}:{v.dtype.str}:{v.shape};".encode())
+        h.update(v.tobytes())
+    return h.hexdigest()
+
+
+class TrainingInterrupted(Exception):
+    """SIGINT or SIGTERM stopped `Trainer.train`; the `last` checkpoint holds the run up
+    to `step`. `exit_code` is the shell's for that signal (130, 143)."""
+
+    def __init__(self, step: int, signum: int, out: Path) -> None:
+        self.step, self.signum, self.out = step, signum, out
+        super().__init__(f"interrupted at step {step} ({signal.Signals(signum).name}); checkpoint written: "
+                         f"resume with scenerep train --out {out} --resume")
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
 
 
 @dataclass
@@ -63,6 +116,11 @@ class Counters:
     policy_episodes: int = 0
     """Finished episodes begun at or after the learner's `policy_start_step` (a run saved
     before this field existed resumes at 0: its `best` then waits for 20 more episodes)."""
+    partial_episode: PartialEpisode | None = None
+    """Set in a checkpoint written mid-episode (an interrupted run), else None."""
+    losses: dict[str, float] = field(default_factory=dict)
+    """The latest update's losses: logged until the next update (PPO's come once per
+    rollout), so a resumed run logs the same rows (older checkpoints: empty)."""
 
 
 class Trainer:
@@ -70,11 +128,15 @@ class Trainer:
     rollouts and PPO epochs for `ppo`) into a run folder."""
 
     def __init__(self, cfg: TrainConfig, learner: Learner, env: ScenarioEnv | EnvProcess, out: Path,
-                 device: torch.device, resume: bool = False, progress: bool = True) -> None:
+                 device: torch.device, resume: bool = False, progress: bool = True, *,
+                 lock: RunLock | None = None, label: str | None = None) -> None:
         """`learner` and `env` are built for `cfg` (`scenerep.registry.make_trainer` builds
-        them by name); the trainer closes the env when training ends."""
+        them by name, after taking the folder's `lock`); the trainer closes the env and
+        unlocks the run folder when training ends. Raises ValueError if another process
+        trains in `out`. `label` starts each plain progress line (a sweep's trial id)."""
         self.cfg, self.out = cfg, Path(out)
         self.progress = progress
+        self.label = label
         self.device = device
         self.env = env
         self.learner = learner
@@ -83,10 +145,18 @@ class Trainer:
         self.progress_fields = (*RATE_FIELDS, *self.learner.loss_keys, "steps_per_s", "wall_s")
         self.counters = Counters()
         self.ckpt_dir = self.out / "checkpoints"
-        check_run_folder(self.out, resume)
-        if resume:
-            self._load_last()
-        write_config(self.out, self.full_config())
+        self._signal: int | None = None
+        if lock is None and not self.out.exists():
+            check_run_folder(self.out, resume)  # --resume of no folder: fail before creating it
+        self._lock = lock if lock is not None else RunLock(self.out)
+        try:
+            check_run_folder(self.out, resume)
+            if resume:
+                self._load_last()
+            write_config(self.out, self.full_config())
+        except BaseException:
+            self._lock.release()
+            raise
 
     # ----------------------------------------------------------------- set-up
     def full_config(self) -> dict[str, Any]:
@@ -101,10 +171,15 @@ class Trainer:
         }
 
     # ---------------------------------------------------------------- running
-    def train(self, stop_after_episodes: int | None = None) -> Counters:
-        """Train until `cfg.steps` agent steps (or, for tests, until a checkpoint after
-        `stop_after_episodes` episodes, as if the run were killed right after it)."""
+    def train(self, stop_after_episodes: int | None = None, stop_at_step: int | None = None) -> Counters:
+        """Train until `cfg.steps` agent steps; on SIGINT or SIGTERM, write `last` after the
+        step under way and raise `TrainingInterrupted`. For tests: return after the
+        checkpoint after `stop_after_episodes` episodes (as if the run were killed right
+        after it), or after one written at step `stop_at_step` as on a signal."""
         cfg, c = self.cfg, self.counters
+        if c.partial_episode is not None and c.step >= cfg.steps:
+            c.partial_episode = None  # resumed with fewer steps: abandoned, as an uninterrupted run would
+            c.episodes += 1
         log = ProgressLog(self.out, self.progress_fields, resume_step=c.step)
         bar = None
         if self.progress and sys.stderr.isatty():
@@ -112,13 +187,19 @@ class Trainer:
 
             bar = tqdm(total=cfg.steps, initial=c.step, unit="step", dynamic_ncols=True,
                        mininterval=1.0, desc=f"{cfg.agent} {cfg.scenario}")
-        losses: dict[str, float] = {}
+        losses: dict[str, float] = dict(c.losses)
         t_last, step_last = time.perf_counter(), c.step
         t_start = time.perf_counter() - c.wall_s
+        self._signal = None
+        previous_handlers = self._catch_signals()
         try:
             while c.step < cfg.steps:
-                obs, info = self.env.reset(seed=cfg.seed * EPISODES_PER_SEED + c.episodes)
-                ep_return, outcome, ep_start = 0.0, None, c.step
+                seed = cfg.seed * EPISODES_PER_SEED + c.episodes
+                obs, info = self.env.reset(seed=seed)
+                ep_return, outcome, ep_start, actions = 0.0, None, c.step, []
+                if c.partial_episode is not None:  # resumed mid-episode
+                    obs, ep_return, ep_start, actions = self._replay(c.partial_episode, seed, obs)
+                    c.partial_episode = None
                 while c.step < cfg.steps:
                     action = self.learner.act(obs, c.step)
                     update_now = self.learner.update_due(c.step)
@@ -133,6 +214,7 @@ class Trainer:
                     stored = self._guard(c.step, self.learner.store, obs, action, r, next_obs, term, trunc)
                     if stored:
                         losses = stored
+                    actions.append(action)
                     obs = next_obs
                     ep_return += r
                     c.step += 1
@@ -150,11 +232,17 @@ class Trainer:
                         if bar is not None:
                             bar.set_postfix(status)
                         elif self.progress:  # not a terminal: one plain line per log row
-                            print(f"step {c.step}/{cfg.steps} episodes {c.episodes} "
+                            print(f"{f'[{self.label}] ' if self.label else ''}step {c.step}/{cfg.steps} "
+                                  f"episodes {c.episodes} "
                                   + " ".join(f"{k} {v}" for k, v in status.items()), flush=True)
                     if term or trunc:
                         outcome = info["outcome"]
                         break
+                    if self._stop_requested(stop_at_step) and c.step < cfg.steps:
+                        c.partial_episode = PartialEpisode(seed, ep_start, ep_return, [a.tolist() for a in actions],
+                                                           obs_digest(obs))
+                        self._save_last(losses, t_start)
+                        return self._stopped()
                 if outcome is None:  # step budget reached mid-episode: abandon it
                     c.episodes += 1  # (its index is used up, so a longer resumed run starts afresh)
                     break
@@ -165,23 +253,77 @@ class Trainer:
                     c.policy_episodes += 1
                 log.scalar("episode/return", ep_return, c.step)
                 self._maybe_save_best()
-                if c.episodes % cfg.checkpoint_every == 0 or c.episodes == stop_after_episodes:
-                    c.wall_s = time.perf_counter() - t_start
-                    self._save_last()
+                saved = c.episodes % cfg.checkpoint_every == 0 or c.episodes == stop_after_episodes
+                if saved:
+                    self._save_last(losses, t_start)
                     if c.episodes == stop_after_episodes:
                         return c
-            c.wall_s = time.perf_counter() - t_start
-            self._save_last()
+                if self._stop_requested(stop_at_step) and c.step < cfg.steps:  # stopped at an episode end
+                    if not saved:
+                        self._save_last(losses, t_start)
+                    return self._stopped()
+            self._save_last(losses, t_start)
         finally:
-            self.close()
-            if bar is not None:
-                bar.close()
-            log.close()
+            try:
+                self.close()
+                if bar is not None:
+                    bar.close()
+                log.close()
+            finally:
+                self._restore_signals(previous_handlers)
         return c
 
     def close(self) -> None:
-        """Stop the simulator (its worker process, with `overlap`)."""
-        self.env.close()
+        """Stop the simulator (its worker process, with `overlap`) and unlock the run folder."""
+        try:
+            self.env.close()
+        finally:
+            self._lock.release()
+
+    # ------------------------------------------------------------ interrupts
+    def _catch_signals(self) -> dict[int, Any]:
+        """While `train` runs, SIGINT and SIGTERM only ask it to stop (`_stop_requested`);
+        returns the handlers they had. (Only the main thread may set handlers.)"""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        return {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        if self._signal is None:
+            self._signal = signum
+
+    @staticmethod
+    def _restore_signals(previous: dict[int, Any]) -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+    def _stop_requested(self, stop_at_step: int | None) -> bool:
+        return self._signal is not None or self.counters.step == stop_at_step
+
+    def _stopped(self) -> Counters:
+        """After the checkpoint of a stop: raise for a signal, return for `stop_at_step`."""
+        if self._signal is not None:
+            raise TrainingInterrupted(self.counters.step, self._signal, self.out)
+        return self.counters
+
+    def _replay(self, partial: PartialEpisode, seed: int,
+                obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], float, int, list[np.ndarray]]:
+        """Step the freshly reset env through an interrupted episode's actions, without the
+        learner; returns the observation reached, the return, the start step and the actions."""
+        where = f"the unfinished episode of the checkpoint in {self.ckpt_dir}"
+        if partial.seed != seed:
+            raise ValueError(f"{where} has seed {partial.seed}, but episode {self.counters.episodes} "
+                             f"of this run has seed {seed}: the checkpoint's counters are inconsistent")
+        actions = [np.asarray(a, dtype=np.float32) for a in partial.actions]
+        for i, action in enumerate(actions):
+            obs, _, term, trunc, _ = self.env.step(action)
+            if term or trunc:  # it was under way after all of them
+                raise ValueError(f"replaying {where} ended it after {i + 1} of {len(actions)} steps: the "
+                                 f"simulator is not the one that wrote the checkpoint (another version or setting)")
+        if obs_digest(obs) != partial.obs_digest:
+            raise ValueError(f"replaying {where} reached another observation than the interrupted run: the "
+                             f"simulator is not the one that wrote the checkpoint (another version or setting)")
+        return obs, partial.ep_return, partial.start_step, actions
 
     def _update(self, step: int) -> dict[str, float]:
         return self._guard(step, self.learner.update, step)
@@ -223,17 +365,24 @@ class Trainer:
             c.best_success, c.best_step = rate, c.step
             self._write_dir("best", with_replay=False)
 
-    def _save_last(self) -> None:
+    def _save_last(self, losses: dict[str, float], t_start: float) -> None:
+        """`last`, with the latest losses and the wall time so far in the counters."""
+        self.counters.losses = {k: float(v) for k, v in losses.items()}
+        self.counters.wall_s = time.perf_counter() - t_start
         self._write_dir("last", with_replay=True)
 
     def _write_dir(self, name: str, with_replay: bool) -> None:
         meta = {"counters": asdict(self.counters), "kind": name}
-        write_checkpoint_dir(self.ckpt_dir, name, self.learner.state_dict(), self.full_config(), meta,
+        config = self.full_config()
+        write_checkpoint_dir(self.ckpt_dir, name, self.learner.state_dict(), config, meta,
                              self.learner.save_data if with_replay else None)
+        write_policy_file(self.out, name, self.agent.policy_state_dict(), config, meta["counters"])
 
     def _load_last(self) -> None:
         d = last_checkpoint_dir(self.ckpt_dir)
         ck = load_checkpoint(d / "agent.pt", map_location=self.device, restore_rng=True)
         self.learner.load_state_dict(ck.state)
         self.learner.load_data(d)
-        self.counters = Counters(**ck.meta["counters"])
+        fields = dict(ck.meta["counters"])
+        partial = fields.pop("partial_episode", None)  # absent in checkpoints of older code
+        self.counters = Counters(**fields, partial_episode=PartialEpisode(**partial) if partial else None)

@@ -1,0 +1,1002 @@
+"""`scenerep report`: the paper's result tables and figures from run folders and evaluations.
+
+Every eval.json and every run folder (a folder with config.json and progress.csv) under
+the folders given is read, whatever the layout: RUN/eval_<split>_<checkpoint>/eval.json
+(the README's commands), results/rule_based/AGENT/SCENARIO/eval.json, and the sweep
+engine's DIR/trials/ID/run/ beside DIR/trials/ID/eval_<split>_<checkpoint>/eval.json.
+REPORT/report.md then holds, with a CSV per table and the PNG figures:
+
+- Table III: test results (the paper's `tab:tab2`): success / collision / stagnation % per
+  method and scenario, mean ± std over training seeds, with a Wilson interval over the
+  pooled episodes and (rliable) a stratified-bootstrap interval over seeds; best and last
+  checkpoints in two tables;
+- Table IV: completion time (`table_4`) and Table V: ablations (`table_5`, when runs of
+  the ablation presets exist), the paper's numbers beside ours;
+- test success against the SLT horizon T_G, the training curves per scenario (Fig. 8),
+  and (rliable) the interquartile mean and the probability of improvement over scenarios;
+- every run found, and what was skipped or set aside as a duplicate, with the reason:
+  nothing is counted silently.
+
+A method is an agent plus the settings that tell its runs apart (`seeds.variant_labels`),
+the traffic settings of the backend (`junctions`, `arrivals`, ...) among them; each
+backend gets its own tables, since the paper's numbers are SMARTS's.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import statistics
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from scenerep.analysis.curves import (
+    curve_on_grid,
+    differing_settings,
+    mean_curve,
+    plot_mean_curves,
+    read_progress,
+)
+from scenerep.analysis.seeds import (
+    RATES,
+    SeedResult,
+    evaluation_result,
+    group_methods,
+    settings_with_defaults,
+    variant_labels,
+)
+from scenerep.runs import flat_settings, read_json
+
+PAPER_FILE = Path(__file__).with_name("paper_results.json")
+#: Training seeds per method and scenario in the paper ("each experiment is conducted 5 times").
+PAPER_SEEDS = 5
+#: The paper's scenarios, in its column order; others found come after them.
+SCENARIO_ORDER = ("left_turn", "double_merge", "roundabout_a", "roundabout_b", "roundabout_c")
+#: Row order: the paper's (RDM, PPO, SAC, DrQ, DT, MST, Proposed), ours beside, then the ablations.
+AGENT_ORDER = ("rdm", "careful", "ppo", "sac-lstm", "drq", "dt", "mst", "scenerep",
+               "mst-no-ego-routes", "slt-no-routes", "mst-no-routes")
+ABLATIONS = ("mst-no-ego-routes", "slt-no-routes", "mst-no-routes")
+#: Table V's columns in the paper's order (Proposed, MST, Ego, N-SLT, N, SAC).
+TABLE5_AGENTS = ("scenerep", "mst", "mst-no-ego-routes", "slt-no-routes", "mst-no-routes", "sac-lstm")
+#: Folders that hold no eval.json or run folder of their own (walking them is slow).
+_SKIP_DIRS = {"trajectories", "videos", "tensorboard", "checkpoints", "__pycache__"}
+_RATE_NAMES = {"success_rate": "success", "collision_rate": "collision", "stagnation_rate": "stagnation"}
+#: The files a report writes: removed from REPORT first, so no stale figure stays behind.
+_OUTPUT_GLOBS = ("report.md", "table3_*.csv", "table4_*.csv", "table5_*.csv", "tg_*.csv", "tg_*.png",
+                 "curves_*.png", "curves_*.csv", "aggregate_*.csv", "runs.csv", "skipped.csv", "duplicates.csv")
+
+
+# ----------------------------------------------------------------------------- reading
+
+@dataclass(frozen=True)
+class Problem:
+    """A file or folder left out of every table, and why."""
+
+    path: Path
+    reason: str
+
+
+@dataclass
+class RunInfo:
+    """A run folder: what trained, how far, which weights it kept, its evaluations."""
+
+    path: Path
+    agent: str
+    scenario: str
+    backend: str
+    seed: int
+    settings: dict[str, object]
+    traffic: dict[str, object]
+    steps: float
+    progress: dict[str, list[float]]
+    weights: list[str]
+    evaluations: list[SeedResult] = field(default_factory=list)
+    method: str = ""
+
+    @property
+    def has_curve(self) -> bool:
+        """Whether progress.csv logs the training success rate (dt, offline, does not)."""
+        return any(not math.isnan(v) for v in self.progress.get("success_rate", []))
+
+
+@dataclass
+class Found:
+    """Everything read under the report's folders."""
+
+    roots: list[Path]
+    evaluations: list[SeedResult]
+    runs: list[RunInfo]
+    problems: list[Problem]
+    traffic: dict[Path, dict[str, object]]  # eval.json -> the traffic settings it was evaluated on
+    methods: dict[Path, str] = field(default_factory=dict)  # eval.json -> method name
+    differing: dict[str, list[str]] = field(default_factory=dict)  # agent -> settings telling its runs apart
+
+
+def _walk(root: Path) -> Iterator[tuple[Path, set[str]]]:
+    """(folder, its file names) under `root`, hidden folders and bulky outputs left out."""
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d not in _SKIP_DIRS)
+        yield Path(dirpath), set(filenames)
+
+
+def _traffic(backend_kwargs: Any) -> dict[str, object]:
+    """The backend settings an env ran with (junction model, arrivals, flow scale), flat."""
+    if not isinstance(backend_kwargs, dict):
+        return {}
+    return {k: v if isinstance(v, (str, int, float, bool)) else json.dumps(v, sort_keys=True)
+            for k, v in sorted(backend_kwargs.items())}
+
+
+def _weights(run: Path) -> list[str]:
+    """The weights a run folder kept: policy.pt (the sweep engine's), its checkpoints."""
+    found = ["policy.pt"] if (run / "policy.pt").is_file() else []
+    ck = run / "checkpoints"
+    if (ck / "best" / "agent.pt").is_file():
+        found.append("best checkpoint")
+    if (ck / "last" / "agent.pt").is_file() or (ck / "last.old" / "agent.pt").is_file():
+        found.append("last checkpoint")
+    return found
+
+
+def _read_run(path: Path, files: set[str]) -> RunInfo | Problem | None:
+    """A run folder, the problem that keeps it out, or None where `path` is no run at all
+    (a config.json of something else, with no progress.csv)."""
+    has_progress = "progress.csv" in files
+    if "config.json" not in files:
+        return Problem(path, "run folder without config.json (progress.csv only): agent, scenario and seed "
+                             "unknown") if has_progress else None
+    try:
+        config = read_json(path / "config.json")
+    except ValueError as exc:
+        return Problem(path, str(exc)) if has_progress else None
+    train = config.get("train") if isinstance(config, dict) else None
+    if not isinstance(train, dict):
+        return Problem(path, "config.json is not a run config (no \"train\" section)") if has_progress else None
+    if not has_progress:
+        return Problem(path, "partial run folder: config.json but no progress.csv (training logged no row)")
+    bad = [k for k, kind in (("agent", str), ("scenario", str), ("seed", int))
+           if not isinstance(train.get(k), kind) or isinstance(train.get(k), bool)]
+    if bad:
+        return Problem(path, f"config.json: train.{', train.'.join(bad)} missing or of the wrong type")
+    try:
+        progress = read_progress(path)
+    except (ValueError, TypeError) as exc:
+        return Problem(path, f"progress.csv: {exc}")
+    steps = [s for s in progress.get("step", []) if not math.isnan(s)]
+    if not steps:
+        return Problem(path, "progress.csv has no step column")
+    settings = settings_with_defaults(flat_settings(config))
+    env = config.get("env") if isinstance(config.get("env"), dict) else {}
+    return RunInfo(path=path, agent=train["agent"], scenario=train["scenario"],
+                   backend=str(env.get("backend") or settings.get("backend", "highway")), seed=train["seed"],
+                   settings=settings, traffic=_traffic(env.get("backend_kwargs", train.get("backend_kwargs"))),
+                   steps=max(steps), progress=progress, weights=_weights(path))
+
+
+def _check_summary(summary: Any) -> str | None:
+    """Why an eval.json cannot be counted (missing keys, 0 episodes, a rate off [0, 1]), or None."""
+    if not isinstance(summary, dict):
+        return "eval.json is not a JSON object"
+    kinds = {"agent": str, "scenario": str, "split": str, "backend": str, "episodes": int,
+             **{r: (int, float) for r in RATES}}
+    missing = [k for k in kinds if k not in summary]
+    if missing:
+        return f"eval.json lacks {', '.join(missing)}"
+    wrong = [k for k, kind in kinds.items() if not isinstance(summary[k], kind) or isinstance(summary[k], bool)]
+    if wrong:
+        return f"eval.json: {', '.join(wrong)} of the wrong type"
+    if summary["episodes"] <= 0:
+        return f"eval.json has {summary['episodes']} episodes"
+    sim_errors = summary.get("sim_errors", 0)
+    if not isinstance(sim_errors, int) or not 0 <= sim_errors < summary["episodes"]:
+        return f"eval.json: sim_errors {sim_errors!r} of {summary['episodes']} episodes leaves none to count"
+    off = [r for r in RATES if not 0.0 <= summary[r] <= 1.0]
+    if off:
+        return f"eval.json: {', '.join(off)} outside [0, 1]"
+    ct = summary.get("completion_time_s")
+    if ct is not None and not (isinstance(ct, dict) and isinstance(ct.get("mean"), (int, float))):
+        return "eval.json: completion_time_s is neither null nor {mean, std}"
+    run = summary.get("run")
+    if run is not None and not (isinstance(run, dict) and isinstance(run.get("seed"), int)):
+        return "eval.json: its run block has no integer seed"
+    return None
+
+
+def _owner(file: Path, candidates: set[Path]) -> Path | None:
+    """The run folder an eval.json belongs to: RUN/eval.json, RUN/eval_x/eval.json, or
+    TRIAL/run beside TRIAL/eval_x/eval.json (the sweep engine's layout)."""
+    for d in (file.parent, file.parent.parent, file.parent.parent / "run"):
+        if d in candidates:
+            return d
+    return None
+
+
+def discover(dirs: list[Path]) -> Found:
+    """Every eval.json and run folder under `dirs`, checked; what cannot be counted is a
+    `Problem`. An evaluation of a skipped run folder is skipped too, and a trained agent's
+    evaluation must name its seed and checkpoint. Errors: no folder exists, nothing found."""
+    roots, problems = [], []
+    for d in map(Path, dirs):
+        if d.is_dir():
+            roots.append(d.resolve())
+        else:
+            problems.append(Problem(d, "no such folder" if not d.exists() else "not a folder"))
+    if not roots:
+        raise ValueError(f"none of the folders exists: {', '.join(map(str, dirs))}")
+    eval_files: set[Path] = set()
+    run_dirs: dict[Path, set[str]] = {}
+    for root in roots:
+        for folder, files in _walk(root):
+            if "eval.json" in files:
+                eval_files.add(folder / "eval.json")
+            if "config.json" in files or "progress.csv" in files:
+                run_dirs[folder] = files
+    runs: dict[Path, RunInfo] = {}
+    bad_runs: dict[Path, str] = {}
+    for path in sorted(run_dirs):
+        got = _read_run(path, run_dirs[path])
+        if isinstance(got, RunInfo):
+            runs[path] = got
+        elif isinstance(got, Problem):
+            problems.append(got)
+            bad_runs[path] = got.reason
+    candidates = set(runs) | set(bad_runs)
+    from scenerep.registry import LEARNED
+
+    evaluations, traffic = [], {}
+    with_skipped: set[Path] = set()  # run folders with an evaluation that is skipped
+    for file in sorted(eval_files):
+        owner = _owner(file, candidates)
+        try:
+            summary = read_json(file)
+        except ValueError as exc:
+            problems.append(Problem(file, str(exc)))
+            with_skipped.add(owner)
+            continue
+        reason = _check_summary(summary)
+        if reason is None and owner in bad_runs:
+            reason = f"its run folder {owner.name} is skipped ({bad_runs[owner]})"
+        if reason is not None:
+            problems.append(Problem(file, reason))
+            with_skipped.add(owner)
+            continue
+        r = evaluation_result(file, summary, owner)
+        trained = r.seed is not None or summary["agent"] in LEARNED
+        if trained and r.seed is None:
+            reason = ("a trained agent's evaluation that names no run (no run block in eval.json, no run folder "
+                      "above it): its training seed is unknown")
+        elif trained and r.checkpoint not in ("best", "last"):
+            reason = (f"checkpoint unknown ({r.checkpoint!r}): eval.json does not record it and its folder is "
+                      "not named eval_<split>_<best|last>")
+        if reason is not None:
+            problems.append(Problem(file, reason))
+            with_skipped.add(owner)
+            continue
+        evaluations.append(r)
+        # A run is evaluated on its own traffic settings plus any override (`evaluate_run`), so
+        # its config fills in what an older eval.json did not record (`junctions` before 52a6693).
+        traffic[file] = {**(runs[owner].traffic if owner in runs else {}),
+                         **_traffic((summary.get("env") or {}).get("backend_kwargs"))}
+        if owner in runs:
+            runs[owner].evaluations.append(r)
+    for run in runs.values():
+        if not run.evaluations:
+            what = ("its evaluations are skipped (below)" if run.path in with_skipped else
+                    "no evaluation beside it")
+            problems.append(Problem(run.path, f"{what}: in no table" +
+                                    (" (its training curve is drawn)" if run.has_curve else "")))
+    if not evaluations and not runs:
+        raise ValueError(f"no eval.json and no run folder (config.json + progress.csv) under "
+                         f"{', '.join(map(str, dirs))}" + (f"; {len(problems)} skipped" if problems else ""))
+    found = Found(roots, evaluations, list(runs.values()), problems, traffic)
+    _name_methods(found)
+    return found
+
+
+def _name_methods(found: Found) -> None:
+    """Method names for every evaluation and run: per agent, the settings (traffic
+    included, a missing traffic key counting as `default`) that differ between them."""
+    items: dict[str, list[tuple[object, dict[str, object]]]] = {}
+    for r in found.evaluations:
+        items.setdefault(r.summary["agent"], []).append((r, {**r.settings, **found.traffic[r.path]}))
+    for run in found.runs:
+        items.setdefault(run.agent, []).append((run, {**run.settings, **run.traffic}))
+    for agent, pairs in items.items():
+        keys = sorted({k for r in found.evaluations if r.summary["agent"] == agent for k in found.traffic[r.path]} |
+                      {k for run in found.runs if run.agent == agent for k in run.traffic})
+        dicts = [{**{k: "default" for k in keys}, **s} for _, s in pairs]
+        labels = variant_labels(agent, dicts, defaults={k: "default" for k in keys})
+        found.differing[agent] = [k for k in differing_settings(dicts) if k != "backend"]
+        for (obj, _), label in zip(pairs, labels):
+            if isinstance(obj, RunInfo):
+                obj.method = label
+            else:
+                found.methods[obj.path] = label
+
+
+# ----------------------------------------------------------------------------- statistics
+
+def _rliable():
+    """rliable's library and metrics modules, or None where it cannot be imported."""
+    try:
+        from rliable import library, metrics
+    except Exception:  # noqa: BLE001 - not installed, or a dependency (arch, pandas) that fails to import
+        return None
+    return library, metrics
+
+
+@contextlib.contextmanager
+def _seeded(seed: int = 0) -> Iterator[None]:
+    """numpy's global random state seeded (rliable's bootstrap draws from it), then restored,
+    so a report's intervals are the same every time."""
+    import numpy as np
+
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+def _counted(r: SeedResult) -> int:
+    """Episodes an evaluation's rates are over (those without a simulator error)."""
+    return r.summary["episodes"] - r.summary.get("sim_errors", 0)
+
+
+def _mean_std(values: list[float]) -> tuple[float, float | None]:
+    """Mean and sample std (None for one value)."""
+    return statistics.mean(values), statistics.stdev(values) if len(values) > 1 else None
+
+
+@dataclass
+class Cell:
+    """One method on one scenario (split, checkpoint): its evaluations over seeds."""
+
+    key: dict[str, object]
+    results: list[SeedResult]
+    trained: bool
+    rates: dict[str, tuple[float, float | None]] = field(default_factory=dict)
+    wilson: tuple[float, float] = (0.0, 1.0)
+    bootstrap: tuple[float, float] | None = None
+    time: tuple[float, float | None] | None = None  # mean, std over seeds of each seed's mean
+    time_episode_std: float | None = None  # one seed: the std over its successful episodes
+    time_seeds: int = 0
+    off_route: float | None = None  # mean over seeds (None where an older eval.json lacks it)
+
+    @property
+    def seeds(self) -> int:
+        return len(self.results)
+
+    @property
+    def few_seeds(self) -> bool:
+        """Fewer training seeds than the paper's 5 (rule-based drivers have none)."""
+        return self.trained and self.seeds < PAPER_SEEDS
+
+
+def make_cell(key: dict[str, object], results: list[SeedResult], rl: tuple[Any, Any] | None, reps: int) -> Cell:
+    """A cell's statistics: each rate's mean ± std over seeds, the Wilson interval of success
+    over the pooled episodes, rliable's stratified-bootstrap interval of the mean success
+    over seeds (two seeds or more; `rl` None: skipped), and the completion time."""
+    from scenerep.evaluation import wilson_interval
+
+    cell = Cell(key, results, trained=any(r.seed is not None for r in results))
+    cell.rates = {name: _mean_std([r.summary[name] for r in results]) for name in RATES}
+    successes = sum(round(r.summary["success_rate"] * _counted(r)) for r in results)
+    cell.wilson = wilson_interval(successes, sum(_counted(r) for r in results))
+    if rl is not None and cell.trained and len(results) >= 2:
+        import numpy as np
+
+        scores = np.array([[r.summary["success_rate"]] for r in results])
+        with _seeded():
+            _, ci = rl[0].get_interval_estimates({"m": scores}, lambda s: np.array([s.mean()]), reps=reps)
+        cell.bootstrap = (float(ci["m"][0][0]), float(ci["m"][1][0]))
+    off = [r.summary.get("off_route_rate") for r in results]
+    if all(isinstance(v, (int, float)) for v in off):
+        cell.off_route = statistics.mean(off)
+    times = [r.summary["completion_time_s"] for r in results if r.summary.get("completion_time_s")]
+    if times:
+        cell.time = _mean_std([t["mean"] for t in times])
+        cell.time_seeds = len(times)
+        if len(times) == 1 and isinstance(times[0].get("std"), (int, float)):
+            cell.time_episode_std = float(times[0]["std"])
+    return cell
+
+
+# ----------------------------------------------------------------------------- formatting
+
+def _pct(x: float | None, digits: int = 0) -> str:
+    return "" if x is None else f"{100 * x:.{digits}f}"
+
+
+def _pm(mean: float, std: float | None) -> str:
+    """`56 ± 4` (percent), or `56` for one seed."""
+    return _pct(mean) if std is None else f"{_pct(mean)} ± {_pct(std)}"
+
+
+def _interval(ci: tuple[float, float] | None) -> str:
+    return "" if ci is None else f"[{_pct(ci[0])}, {_pct(ci[1])}]"
+
+
+def _md(head: list[str], rows: list[list[str]]) -> str:
+    """A markdown table (a `|` inside a cell escaped)."""
+    esc = [[c.replace("|", "\\|") for c in row] for row in rows]
+    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] +
+                     ["| " + " | ".join(row) + " |" for row in esc])
+
+
+def _write_csv(path: Path, head: list[str], rows: list[list[object]]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(head)
+        w.writerows([["" if v is None else (round(v, 4) if isinstance(v, float) else v) for v in row]
+                     for row in rows])
+
+
+def _pct_pair(pair: tuple[float, float] | None) -> list[float | None]:
+    """An interval as two CSV percent columns (empty when there is none)."""
+    return [None, None] if pair is None else [100 * pair[0], 100 * pair[1]]
+
+
+def _rate_columns(cell: Cell, names: tuple[str, ...] = RATES) -> list[float | None]:
+    """Mean and std (percent) of each rate, for a CSV row."""
+    return [v for name in names for v in (100 * cell.rates[name][0],
+                                          None if cell.rates[name][1] is None else 100 * cell.rates[name][1])]
+
+
+def _paper_columns(pv: dict | None, keys: tuple[str, ...]) -> list[object]:
+    return [pv[k] if pv else None for k in keys]
+
+
+def _scenario_rank(scenario: str) -> tuple[int, str]:
+    return (SCENARIO_ORDER.index(scenario) if scenario in SCENARIO_ORDER else len(SCENARIO_ORDER), scenario)
+
+
+def _seeds_text(cell: Cell) -> str:
+    if not cell.trained:
+        return "rule-based"
+    return f"{cell.seeds} seed{'s' if cell.seeds != 1 else ''}{'†' if cell.few_seeds else ''}"
+
+
+# ----------------------------------------------------------------------------- the report
+
+@dataclass
+class ReportSummary:
+    """What `build_report` wrote, for the CLI's one line."""
+
+    path: Path
+    cells: int
+    runs: int
+    skipped: int
+    duplicates: int
+    files: list[Path]
+
+
+def load_paper() -> dict[str, Any]:
+    """The paper's typed tables (paper_results.json), with `agent_to_paper`: our agent -> its name."""
+    paper = json.loads(PAPER_FILE.read_text())
+    paper["agent_to_paper"] = {agent: name for name, agent in paper["methods"].items()}
+    return paper
+
+
+def _paper_cell(paper: dict, table: str, agent: str, scenario: str) -> tuple[str | None, dict | None]:
+    """(the paper's method name, its numbers) for one of our agents on a scenario in a table."""
+    name = paper["agent_to_paper"].get(agent)
+    if name is None:
+        return None, None
+    return name, paper["tables"][table]["rows"].get(name, {}).get(scenario)
+
+
+def _scenario_order(names: set[str]) -> list[str]:
+    return [s for s in SCENARIO_ORDER if s in names] + sorted(names - set(SCENARIO_ORDER))
+
+
+def _method_order(methods: dict[str, str]) -> list[str]:
+    """Method names (-> agent) in row order: by agent as the paper lists them, then by name."""
+    rank = {a: i for i, a in enumerate(AGENT_ORDER)}
+    return sorted(methods, key=lambda m: (rank.get(methods[m], len(rank)), methods[m], m != methods[m], m))
+
+
+class _Report:
+    """Builds report.md section by section from what `discover` found."""
+
+    def __init__(self, found: Found, out: Path, split: str, checkpoint: str, reps: int):
+        self.found, self.out, self.split, self.checkpoint, self.reps = found, out, split, checkpoint, reps
+        self.other = "last" if checkpoint == "best" else "best"
+        self.paper = load_paper()
+        self.rl = _rliable()
+        self.groups, self.duplicates = group_methods(found.evaluations, lambda r: found.methods[r.path])
+        self.cells: dict[tuple, Cell] = {}
+        for key, results in self.groups:
+            if key["split"] != split:
+                continue
+            if key["checkpoint"] in (checkpoint, self.other, "-"):
+                self.cells[tuple(key.values())] = make_cell(key, results, self.rl, reps)
+        self.backends = sorted({k["backend"] for k in (c.key for c in self.cells.values())} |
+                               {run.backend for run in found.runs}, key=lambda b: (b != "highway", b))
+        self.files: list[Path] = []
+        self.lines: list[str] = []
+
+    # -- helpers
+
+    def table_cells(self, backend: str, checkpoint: str) -> dict[tuple[str, str], Cell]:
+        """(method, scenario) -> cell of one backend's table; rule-based cells (no
+        checkpoint) appear in the tables of both checkpoints."""
+        return {(c.key["method"], c.key["scenario"]): c for c in self.cells.values()
+                if c.key["backend"] == backend and c.key["checkpoint"] in (checkpoint, "-")}
+
+    def show(self, path: Path) -> str:
+        """A path relative to the folder given that holds it (its name first)."""
+        path = Path(path)
+        for root in sorted(self.found.roots, key=lambda r: len(r.parts)):
+            try:
+                return str(Path(root.name) / path.resolve().relative_to(root))
+            except ValueError:
+                continue
+        return str(path)
+
+    def csv(self, name: str, head: list[str], rows: list[list[object]]) -> str:
+        path = self.out / name
+        _write_csv(path, head, rows)
+        self.files.append(path)
+        return name
+
+    def add(self, *text: str) -> None:
+        self.lines.extend(text)
+
+    # -- sections
+
+    def header(self) -> None:
+        f = self.found
+        other_splits = sorted({r.summary["split"] for r in f.evaluations} - {self.split})
+        self.add("# Results report", "",
+                 f"Read from {', '.join(f'`{self.show(r)}`' for r in f.roots)}: {len(f.evaluations)} evaluations, "
+                 f"{len(f.runs)} run folders; {len(f.problems)} skipped and {len(self.duplicates)} duplicate "
+                 "evaluations set aside (sections at the end)."
+                 + (f" Evaluations on the {', '.join(other_splits)} split are listed under Runs only."
+                    if other_splits else ""), "",
+                 f"Protocol (the paper's): the {self.split} split, the **{self.checkpoint}** checkpoint of each "
+                 f"training run; the {self.other} checkpoint gets a second Table III. Each cell is a mean ± "
+                 "sample std over training seeds of each seed's rate; a rule-based driver (no training seed) is "
+                 f"one evaluation. † marks fewer seeds than the paper's {PAPER_SEEDS}. W: the Wilson 95% "
+                 "interval of success over the pooled episodes of all seeds. B: rliable's stratified-bootstrap "
+                 f"95% interval of the mean success over seeds ({self.reps} resamples; two seeds or more). "
+                 "`paper`: the paper's number for that method and scenario (SMARTS; one number, no spread).", "")
+        if self.rl is None:
+            self.add("**rliable could not be imported**: the bootstrap intervals (B), the interquartile mean "
+                     "and the probability of improvement are skipped (`pip install rliable`).", "")
+        differing = [f"{agent}: {', '.join(keys)}" for agent, keys in
+                     sorted(self.found.differing.items(), key=lambda kv: AGENT_ORDER.index(kv[0])
+                            if kv[0] in AGENT_ORDER else len(AGENT_ORDER)) if keys]
+        if differing:
+            self.add("Methods: an agent, plus the settings that tell its runs apart where they are off today's "
+                     "default (a traffic setting reads `default` where a run set none). Settings that differ "
+                     f"between an agent's runs: {'; '.join(differing)}.", "")
+
+    def table3(self, checkpoint: str) -> int:
+        """Table III for one checkpoint, a table per backend; returns its cell count."""
+        title = "test results" if self.split == "test" else f"{self.split} results"
+        self.add(f"## Table III: {title} ({checkpoint} checkpoint)", "",
+                 "The paper's `tab:tab2`. Per cell: **success** / collision / stagnation % (and off-route, where "
+                 "not 0: the rest), the seeds, W and B "
+                 "intervals of success, and the paper's success / collision / stagnation where it has that "
+                 "method and scenario (all its numbers: last section).", "")
+        rows_csv: list[list] = []
+
+        def cell_text(backend: str, m: str, agent: str, s: str, c) -> str:
+            pname, pv = _paper_cell(self.paper, "test_results", agent, s)
+            paper = f"<br>paper {pv['success']} / {pv['collision']} / {pv['stagnation']}" if pv else ""
+            rt = c.rates
+            off = f" (off-route {_pct(c.off_route)})" if c.off_route and round(100 * c.off_route) else ""
+            rows_csv.append([backend, m, agent, s, self.split, c.key["checkpoint"], c.seeds,
+                             " ".join("-" if r.seed is None else str(r.seed) for r in c.results),
+                             sum(_counted(r) for r in c.results), *_rate_columns(c),
+                             None if c.off_route is None else 100 * c.off_route,
+                             *_pct_pair(c.wilson), *_pct_pair(c.bootstrap), c.few_seeds,
+                             pname if pv else None,
+                             *_paper_columns(pv, ("success", "collision", "stagnation")),
+                             " ".join(self.show(r.path) for r in c.results)])
+            return (f"**{_pm(*rt['success_rate'])}** / {_pm(*rt['collision_rate'])} / "
+                    f"{_pm(*rt['stagnation_rate'])}{off}<br>{_seeds_text(c)} · W {_interval(c.wilson)}"
+                    + (f" · B {_interval(c.bootstrap)}" if c.bootstrap else "") + paper)
+
+        self.method_grids(checkpoint, cell_text)
+        count = len(rows_csv)
+        name = self.csv(f"table3_{self.split}_{checkpoint}.csv",
+                        ["backend", "method", "agent", "scenario", "split", "checkpoint", "seeds", "seed_list",
+                         "episodes", "success_mean", "success_std", "collision_mean", "collision_std",
+                         "stagnation_mean", "stagnation_std", "off_route_mean", "success_wilson_lo", "success_wilson_hi",
+                         "success_bootstrap_lo", "success_bootstrap_hi", "fewer_seeds_than_paper", "paper_method",
+                         "paper_success", "paper_collision", "paper_stagnation", "evaluations"], rows_csv)
+        if not rows_csv:
+            self.add(f"No {self.split} evaluation of a {checkpoint} checkpoint was found.", "")
+        self.add(f"CSV (percent): `{name}`.", "")
+        return count
+
+    def method_grids(self, checkpoint: str, cell_text) -> None:
+        """Per backend, a markdown grid of methods x scenarios (Tables III and IV):
+        `cell_text(backend, method, agent, scenario, cell)` writes each cell that has
+        results (and records its CSV row); an empty cell reads `–`."""
+        for backend in self.backends:
+            cells = self.table_cells(backend, checkpoint)
+            if not cells:
+                continue
+            scenarios = _scenario_order({s for _, s in cells})
+            agents = {m: c.key["agent"] for (m, _), c in cells.items()}
+            rows = [[f"`{m}`", *(cell_text(backend, m, agents[m], s, cells[(m, s)]) if (m, s) in cells else "–"
+                                 for s in scenarios)] for m in _method_order(agents)]
+            self.add(f"### {backend} backend", "", _md(["method", *scenarios], rows), "")
+
+    def table4(self) -> None:
+        """Table IV: completion time of the successful episodes, mean ± std over seeds."""
+        self.add(f"## Table IV: completion time ({self.checkpoint} checkpoint)", "",
+                 "The paper's `table_4`: seconds to the goal over the successful test episodes. Ours: mean ± std "
+                 "over seeds of each seed's mean (one seed: its mean, and the std over its episodes).", "")
+        rows_csv: list[list] = []
+
+        def cell_text(backend: str, m: str, agent: str, s: str, c) -> str:
+            _, pv = _paper_cell(self.paper, "completion_time", agent, s)
+            paper = f"<br>paper {pv['mean']:.1f} ± {pv['std']:.1f}" if pv else ""
+            rows_csv.append([backend, m, agent, s, self.split, c.key["checkpoint"], c.seeds, c.time_seeds,
+                             *(c.time or (None, None)), c.time_episode_std,
+                             *_paper_columns(pv, ("mean", "std"))])
+            if c.time is None:
+                return f"no success<br>{_seeds_text(c)}" + paper
+            mean, std = c.time
+            t = f"{mean:.1f}" + (f" ± {std:.1f}" if std is not None else
+                                 f" (episodes' std {c.time_episode_std:.1f})"
+                                 if c.time_episode_std is not None else "")
+            with_success = f" ({c.time_seeds} with a success)" if c.trained and c.time_seeds < c.seeds else ""
+            return f"{t}<br>{_seeds_text(c)}{with_success}" + paper
+
+        self.method_grids(self.checkpoint, cell_text)
+        name = self.csv(f"table4_{self.split}_{self.checkpoint}.csv",
+                        ["backend", "method", "agent", "scenario", "split", "checkpoint", "seeds",
+                         "seeds_with_success", "time_mean_s", "time_std_over_seeds_s", "time_std_over_episodes_s",
+                         "paper_mean_s", "paper_std_s"], rows_csv)
+        self.add(f"CSV: `{name}`.", "")
+
+    def table5(self) -> None:
+        """Table V: the ablation presets beside scenerep, mst and sac-lstm, on the scenarios
+        where an ablation preset has an evaluation."""
+        rows_csv, blocks = [], []
+        for backend in self.backends:
+            cells = self.table_cells(backend, self.checkpoint)
+            scenarios = _scenario_order({s for (_, s), c in cells.items() if c.key["agent"] in ABLATIONS})
+            for s in scenarios:
+                rows = []
+                for agent in TABLE5_AGENTS:
+                    pname, pv = _paper_cell(self.paper, "ablations", agent, s)
+                    here = {m: c for (m, sc), c in cells.items() if sc == s and c.key["agent"] == agent}
+                    for m in _method_order({m: agent for m in here}) or [None]:
+                        c = here.get(m) if m else None
+                        rt = c.rates if c else None
+                        rows.append([pname or agent, f"`{m}`" if m else "–", _seeds_text(c) if c else "",
+                                     _pm(*rt["success_rate"]) if c else "", _pm(*rt["collision_rate"]) if c else "",
+                                     str(pv["success"]) if pv else "", str(pv["collision"]) if pv else ""])
+                        if c:
+                            rows_csv.append([backend, s, pname, m, agent, c.seeds,
+                                             *_rate_columns(c, ("success_rate", "collision_rate")),
+                                             *_paper_columns(pv, ("success", "collision"))])
+                blocks.append((backend, s, rows))
+        if not blocks:
+            return
+        self.add(f"## Table V: ablations ({self.checkpoint} checkpoint)", "",
+                 "The paper's `table_5` (its columns Proposed, MST, Ego, N-SLT, N, SAC are our scenerep, mst, "
+                 "mst-no-ego-routes, slt-no-routes, mst-no-routes, sac-lstm), on the scenarios where an ablation "
+                 "preset was evaluated. Success and collision %, mean ± std over seeds.", "")
+        for backend, s, rows in blocks:
+            self.add(f"### {s} ({backend} backend)", "",
+                     _md(["paper column", "method", "seeds", "success %", "collision %", "paper success %",
+                          "paper collision %"], rows), "")
+        name = self.csv(f"table5_{self.split}_{self.checkpoint}.csv",
+                        ["backend", "scenario", "paper_column", "method", "agent", "seeds", "success_mean",
+                         "success_std", "collision_mean", "collision_std", "paper_success", "paper_collision"],
+                        rows_csv)
+        self.add(f"CSV: `{name}`.", "")
+
+    def tg(self) -> None:
+        """Test success against the SLT horizon T_G (the paper's T_G figure), where scenerep
+        runs differing in `slt_horizon` were evaluated; one line per scenario and the other
+        settings that tell the runs apart."""
+        series: dict[tuple, dict[int, Cell]] = {}
+        others = [k for k in self.found.differing.get("scenerep", []) if k != "slt_horizon"]
+        for c in self.cells.values():
+            if c.key["agent"] != "scenerep" or c.key["checkpoint"] != self.checkpoint:
+                continue
+            s = {**c.results[0].settings, **self.found.traffic[c.results[0].path]}
+            if "slt_horizon" in s:
+                rest = tuple(repr(s.get(k)) for k in others)  # the same other settings: one line
+                series.setdefault((c.key["backend"], c.key["scenario"], rest), {})[int(s["slt_horizon"])] = c
+        series = {k: v for k, v in series.items() if len(v) >= 2}
+        if not series:
+            return
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6.0, 3.8))
+        rows, rows_csv = [], []
+        for i, ((backend, scenario, _), points) in enumerate(sorted(series.items(), key=lambda kv: (
+                self.backends.index(kv[0][0]), _scenario_rank(kv[0][1]), kv[0][2]))):
+            xs = sorted(points)
+            means = [100 * points[x].rates["success_rate"][0] for x in xs]
+            stds = [100 * (points[x].rates["success_rate"][1] or 0.0) for x in xs]
+            label = f"line {i + 1}: {scenario} ({backend})"
+            ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=label)
+            for x in xs:
+                c = points[x]
+                rows.append([str(i + 1), scenario, backend, str(x), f"`{c.key['method']}`", _seeds_text(c),
+                             _pm(*c.rates["success_rate"])])
+                rows_csv.append([i + 1, backend, scenario, x, c.key["method"], c.seeds,
+                                 *_rate_columns(c, ("success_rate",))])
+        ax.set_xlabel("SLT horizon T_G (steps)")
+        ax.set_ylabel(f"{self.split} success % ({self.checkpoint})")
+        ax.set_ylim(-2, 102)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        png = self.out / "tg_success.png"
+        fig.savefig(png, dpi=110)
+        plt.close(fig)
+        self.files.append(png)
+        name = self.csv("tg_success.csv", ["line", "backend", "scenario", "slt_horizon", "method", "seeds",
+                                           "success_mean", "success_std"], rows_csv)
+        self.add("## Test success vs the SLT horizon T_G", "",
+                 f"The paper's T_G figure (it tries T_G = 0, 3, 5, 10, 20; Table II's is 3; its numbers are not "
+                 f"in the tex). Mean ± std over seeds of scenerep's {self.split} success ({self.checkpoint} "
+                 "checkpoint), one line per scenario and setting of the other options that differ.", "",
+                 _md(["line", "scenario", "backend", "T_G", "method", "seeds", "success %"], rows), "",
+                 "![test success vs T_G](tg_success.png)", "", f"CSV: `{name}`.", "")
+
+    def curves(self) -> None:
+        """Training success per scenario (Fig. 8): mean and standard error over seeds of each
+        method's 20-episode training window, interpolated on a common step grid."""
+        import numpy as np
+
+        self.add("## Training curves (Fig. 8)", "",
+                 "Training success rate (progress.csv `success_rate`: the last 20 training episodes) against "
+                 "agent steps; per method the mean over its seeds and a ±1 standard-error band (two seeds or "
+                 "more), interpolated on 200 steps of a common grid, no further smoothing (the paper's curves "
+                 "are EMA-smoothed). A method's line ends where its shortest seed stopped.", "")
+        by_scene: dict[tuple[str, str], list[RunInfo]] = {}
+        for run in self.found.runs:
+            if run.has_curve:
+                by_scene.setdefault((run.backend, run.scenario), []).append(run)
+        no_curve = sorted(self.show(run.path) for run in self.found.runs if not run.has_curve)
+        for backend, scenario in sorted(by_scene, key=lambda k: (self.backends.index(k[0]), _scenario_rank(k[1]))):
+            runs = by_scene[(backend, scenario)]
+            grid = np.linspace(0, max(r.steps for r in runs), 201)[1:]
+            methods = {r.method: r.agent for r in runs}
+            curves, rows = {}, []
+            for m in _method_order(methods):
+                members = sorted((r for r in runs if r.method == m), key=lambda r: r.seed)
+                mean, se, n = mean_curve([curve_on_grid(r.progress, "success_rate", grid) for r in members])
+                curves[f"{m} ({len(members)} seed{'s' if len(members) != 1 else ''})"] = (mean, se, n)
+                rows += [[m, int(g), int(k), float(a), None if math.isnan(b) else float(b)]
+                         for g, a, b, k in zip(grid, mean, se, n) if not math.isnan(a)]
+            png = self.out / f"curves_{backend}_{scenario}.png"
+            plot_mean_curves(grid, curves, png, f"{scenario} ({backend} backend)")
+            self.files.append(png)
+            name = self.csv(f"curves_{backend}_{scenario}.csv", ["method", "step", "seeds", "success_mean",
+                                                                 "success_se"], rows)
+            self.add(f"### {scenario} ({backend} backend)", "", f"![training curves {scenario}]({png.name})", "",
+                     f"Data: `{name}`.", "")
+        if not by_scene:
+            self.add("No run folder logs a training success rate.", "")
+        if no_curve:
+            self.add(f"Not drawn (progress.csv logs no training success; dt trains offline): "
+                     f"{', '.join(f'`{p}`' for p in no_curve)}.", "")
+
+    def aggregate(self) -> None:
+        """rliable over scenarios: the interquartile mean of each method's test success, and
+        the probability that the reference scenerep method beats each other method, over
+        the scenarios both have."""
+        self.add(f"## Aggregate over scenarios (rliable, {self.checkpoint} checkpoint)", "")
+        if self.rl is None:
+            self.add("Skipped: rliable could not be imported (`pip install rliable`); no numbers are given.", "")
+            return
+        import numpy as np
+
+        library, metrics = self.rl
+        self.add("IQM: the interquartile mean of the per-seed test success over the method's scenarios; its "
+                 "interval is rliable's stratified bootstrap (seeds resampled within each scenario). P(ref > "
+                 "X): rliable's probability of improvement (Mann-Whitney, averaged over the scenarios both "
+                 "have). An interval needs two seeds or more on every scenario of a trained method (a rule-based "
+                 "driver's one evaluation is taken as exact); with fewer only the point estimate is given.", "")
+        iqm_rows, poi_rows = [], []
+
+        def enough(cells: list[Cell]) -> bool:
+            return all(c.seeds >= 2 or not c.trained for c in cells)
+
+        def arrays(cells: list[Cell]) -> list:
+            return [np.array([[r.summary["success_rate"]] for r in c.results]) for c in cells]
+
+        for backend in self.backends:
+            cells = self.table_cells(backend, self.checkpoint)
+            if not cells:
+                continue
+            agents = {m: c.key["agent"] for (m, _), c in cells.items()}
+            methods = _method_order(agents)
+            per: dict[str, dict[str, Cell]] = {m: {s: c for (mm, s), c in cells.items() if mm == m} for m in methods}
+            table = []
+            for m in methods:
+                scs = _scenario_order(set(per[m]))
+                cs = [per[m][s] for s in scs]
+                data = arrays(cs)
+                point = float(metrics.aggregate_iqm(np.concatenate([a.ravel() for a in data])))
+                ci = None
+                if enough(cs) and any(c.trained for c in cs):  # rule-based only: exact, nothing to resample
+                    with _seeded():
+                        _, est = library.get_interval_estimates(
+                            {"m": data}, lambda *a: np.array([metrics.aggregate_iqm(np.concatenate(
+                                [x.ravel() for x in a]))]), reps=self.reps)
+                    ci = (float(est["m"][0][0]), float(est["m"][1][0]))
+                seeds = ", ".join(str(c.seeds) if c.trained else "rule" for c in cs)
+                table.append([f"`{m}`", ", ".join(scs), seeds, _pct(point),
+                              _interval(ci) or ("exact (rule-based)" if not any(c.trained for c in cs) else "–")])
+                iqm_rows.append([backend, m, " ".join(scs), seeds, 100 * point, *_pct_pair(ci)])
+            self.add(f"### {backend} backend: IQM of {self.split} success", "",
+                     _md(["method", "scenarios", "seeds per scenario", "IQM success %", "95% interval"], table), "")
+            refs = [m for m in methods if agents[m] == "scenerep"]
+            if not refs:
+                self.add("No scenerep evaluation on this backend: no probability of improvement.", "")
+                continue
+            ref = max(refs, key=lambda m: (sum(c.seeds for c in per[m].values()), -refs.index(m)))
+            table = []
+            for m in methods:
+                common = _scenario_order(set(per[ref]) & set(per[m]))
+                if m == ref or not common:
+                    continue
+                xs, ys = [per[ref][s] for s in common], [per[m][s] for s in common]
+
+                def poi(*a: Any) -> Any:
+                    k = len(a) // 2
+                    return np.array([np.mean([metrics.probability_of_improvement(a[i], a[k + i]) for i in range(k)])])
+
+                point = float(poi(*arrays(xs), *arrays(ys))[0])
+                ci = None
+                if enough(xs) and enough(ys):
+                    with _seeded():
+                        _, est = library.get_interval_estimates({"p": [*arrays(xs), *arrays(ys)]}, poi,
+                                                                reps=self.reps)
+                    ci = (float(est["p"][0][0]), float(est["p"][1][0]))
+                table.append([f"`{m}`", ", ".join(common), ", ".join(f"{x.seeds} vs {y.seeds}" for x, y in zip(xs, ys)),
+                              f"{point:.2f}", "–" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"])
+                poi_rows.append([backend, ref, m, " ".join(common), point, *(ci or (None, None))])
+            without = [m for m in methods if m != ref and not set(per[ref]) & set(per[m])]
+            self.add(f"### {backend} backend: probability that `{ref}` beats each method", "",
+                     "The reference is the scenerep method with the most evaluations on this backend. "
+                     + (f"No scenario in common (left out): {', '.join(f'`{m}`' for m in without)}." if without
+                        else ""), "",
+                     _md(["method X", "scenarios (both have runs)", "seeds (ref vs X)", "P(ref > X)",
+                          "95% interval"], table) if table else "No other method shares a scenario with it.", "")
+        self.csv(f"aggregate_iqm_{self.split}_{self.checkpoint}.csv",
+                 ["backend", "method", "scenarios", "seeds_per_scenario", "iqm_success", "iqm_lo", "iqm_hi"], iqm_rows)
+        self.csv(f"aggregate_improvement_{self.split}_{self.checkpoint}.csv",
+                 ["backend", "reference", "method", "scenarios", "p_improvement", "p_lo", "p_hi"], poi_rows)
+        self.add(f"CSV: `aggregate_iqm_{self.split}_{self.checkpoint}.csv`, "
+                 f"`aggregate_improvement_{self.split}_{self.checkpoint}.csv`.", "")
+
+    def runs(self) -> None:
+        """Every run folder found: what trained, how far, its weights and evaluations."""
+        rows, rows_csv = [], []
+        order = {a: i for i, a in enumerate(AGENT_ORDER)}
+        for run in sorted(self.found.runs, key=lambda r: (self.backends.index(r.backend), _scenario_rank(r.scenario),
+                                                          order.get(r.agent, 99), r.method, r.seed)):
+            evals = ", ".join(sorted(f"{r.summary['split']}/{r.checkpoint}" for r in run.evaluations)) or "none"
+            weights = ", ".join(run.weights) or "none (no weights kept)"
+            steps = f"{run.steps:,.0f}".replace(",", " ") + (" updates (offline)" if run.agent == "dt" else "")
+            rows.append([f"`{self.show(run.path)}`", f"`{run.method}`", run.scenario, run.backend, str(run.seed),
+                         steps, weights, evals])
+            rows_csv.append([self.show(run.path), run.agent, run.method, run.scenario, run.backend, run.seed,
+                             int(run.steps), " ".join(w.replace(" ", "_") for w in run.weights),
+                             " ".join(sorted(f"{r.summary['split']}/{r.checkpoint}" for r in run.evaluations))])
+        self.add("## Runs", "",
+                 "Every run folder found. Steps: the last progress.csv row. Weights: `policy.pt` (the sweep "
+                 "engine's compact policy) or the checkpoints; a run without weights can be reported, not "
+                 "re-evaluated.", "")
+        self.add(_md(["run", "method", "scenario", "backend", "seed", "steps", "weights", "evaluations"], rows)
+                 if rows else "No run folder.", "")
+        self.csv("runs.csv", ["run", "agent", "method", "scenario", "backend", "seed", "steps", "weights",
+                              "evaluations"], rows_csv)
+
+    def problems(self) -> None:
+        """What was skipped, and the duplicates set aside."""
+        probs = sorted(self.found.problems, key=lambda p: str(p.path))
+        self.add("## Skipped", "")
+        self.add(_md(["path", "reason"], [[f"`{self.show(p.path)}`", p.reason] for p in probs])
+                 if probs else "Nothing.", "")
+        self.csv("skipped.csv", ["path", "reason"], [[self.show(p.path), p.reason] for p in probs])
+        self.add("## Duplicates", "",
+                 "Two evaluations of one method's seed on one scenario, split and checkpoint: only one is counted, "
+                 "the one with more episodes (on a tie, the first by path).", "")
+        rows = [[f"`{self.show(k.path)}`", f"`{self.show(d.path)}`",
+                 f"{k.summary['episodes']} vs {d.summary['episodes']} episodes"] for k, d in self.duplicates]
+        self.add(_md(["counted", "set aside", "why this one"], rows) if rows else "None.", "")
+        self.csv("duplicates.csv", ["counted", "set_aside"],
+                 [[self.show(k.path), self.show(d.path)] for k, d in self.duplicates])
+
+    def paper_notes(self) -> None:
+        p = self.paper
+        names = ", ".join(f"{name} = `{agent}`" for name, agent in p["methods"].items())
+        self.add("## The paper's numbers", "",
+                 f"From `{PAPER_FILE.name}` (typed from the tex): Table III = `tab:tab2`, Table IV = `table_4`, "
+                 f"Table V = `table_5`. Methods: {names}.", "")
+        self.add(*[f"- {n}" for n in p["notes"]], "")
+        rows = p["tables"]["test_results"]["rows"]
+        scenarios = list(p["scenarios"].values())
+        self.add("The paper's Table III (success / collision / stagnation %) and Table IV (s):", "",
+                 _md(["paper method", "our agent", *scenarios],
+                     [[name, f"`{p['methods'][name]}`", *[" / ".join(str(rows[name][s][k]) for k in
+                                                           ("success", "collision", "stagnation")) for s in scenarios]]
+                      for name in rows]), "",
+                 _md(["paper method", "our agent", *scenarios],
+                     [[name, f"`{p['methods'][name]}`", *[f"{t[s]['mean']:.1f} ± {t[s]['std']:.1f}" for s in scenarios]]
+                      for name, t in p["tables"]["completion_time"]["rows"].items()]), "")
+
+    def write(self) -> ReportSummary:
+        self.out.mkdir(parents=True, exist_ok=True)
+        for pattern in _OUTPUT_GLOBS:
+            for old in self.out.glob(pattern):
+                if old.is_file():
+                    old.unlink()
+        self.header()
+        cells = self.table3(self.checkpoint)
+        self.table3(self.other)
+        self.table4()
+        self.table5()
+        self.tg()
+        self.curves()
+        self.aggregate()
+        self.runs()
+        self.problems()
+        self.paper_notes()
+        path = self.out / "report.md"
+        path.write_text("\n".join(self.lines).rstrip() + "\n")
+        self.files.insert(0, path)
+        return ReportSummary(path, cells, len(self.found.runs), len(self.found.problems), len(self.duplicates),
+                             self.files)
+
+
+def build_report(dirs: list[Path], out: Path, split: str = "test", checkpoint: str = "best",
+                 reps: int = 2000) -> ReportSummary:
+    """Read every evaluation and run folder under `dirs`; write REPORT `out`/report.md, a
+    CSV per table and the figures. `reps`: bootstrap resamples per interval."""
+    if checkpoint not in ("best", "last"):
+        raise ValueError(f"checkpoint must be best or last, got {checkpoint!r}")
+    if reps < 100:
+        raise ValueError(f"reps must be at least 100 bootstrap resamples, got {reps}")
+    found = discover([Path(d) for d in dirs])
+    return _Report(found, Path(out), split, checkpoint, reps).write()
+
+
+README_BEGIN = "<!-- scenerep report: Table III (best checkpoint); generated, do not edit -->"
+README_END = "<!-- end of scenerep report -->"
+
+
+def readme_block(report_md: str, report_dir: str) -> str:
+    """The report's first Table III (the best checkpoint's, every backend), for the README,
+    with the command that made it and a link to the whole report."""
+    start = report_md.index("## Table III")
+    end = report_md.index("\n## ", start + 1)
+    body = report_md[start:end].strip().split("\n", 1)[1].strip().replace("### ", "#### ")  # under a README ###
+    return "\n".join([README_BEGIN, "", f"Generated by `scenerep report results --out {report_dir} --readme README.md` "
+                      f"(the whole report, Tables III-V, curves and the runs behind each cell: "
+                      f"[{report_dir}/report.md]({report_dir}/report.md)).", "", body, "", README_END])
+
+
+def update_readme(readme: Path, block: str) -> None:
+    """Replace the README's generated block (between the markers) with `block`."""
+    text = readme.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        raise ValueError(f"{readme} has no generated report block: add the two lines\n{README_BEGIN}\n{README_END}\n"
+                         f"where the table belongs")
+    a, b = text.index(README_BEGIN), text.index(README_END) + len(README_END)
+    readme.write_text(text[:a] + block + text[b:])

@@ -1,0 +1,368 @@
+"""`scenerep sweep`: a grid of trials (agents x scenarios x seeds x variants) from one TOML
+spec, each trained and evaluated as a Ray Tune trial, on this machine or a Ray cluster.
+
+A trial's work is the project's own training (`registry.make_trainer`, resumed from its
+last checkpoint when its folder holds one) and evaluation (`evaluation.evaluate_run`), so a
+sweep started again after a crash, or after its machine was replaced by one with the same
+folder, resumes every unfinished trial and skips the finished ones (`DONE`). Layout:
+
+    OUT/sweep.json                          the spec as read, and the trials
+    OUT/trials/<trial>/run/                 the run folder (config.json, progress.csv, policy.pt, checkpoints/)
+    OUT/trials/<trial>/eval_<split>_<ckpt>/ eval.json, episodes.csv, trajectories/
+    OUT/trials/<trial>/DONE                 written last: what the trial did
+
+A spec (see experiments/*.toml):
+
+    name = "smoke"
+    [grid]       agents, scenarios, seeds (lists)
+    [[variants]] name + settings (optional: another axis of the grid)
+    [train]      TrainConfig fields of every trial (steps, frame_skip, backend, backend_kwargs, ...)
+    [settings]   agent settings applied to every agent whose config has the field;
+                 [settings.<agent>] for one agent only
+    [evaluate]   checkpoints (best, last), split, episodes
+    [resources]  cpus_per_trial, gpus_per_trial
+    [estimate]   steps_per_s per agent (measured figures, for --dry-run)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import tomllib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from scenerep.evaluation import evaluate_rule_based, evaluate_run
+from scenerep.files import atomic_write
+from scenerep.registry import (
+    CONFIG_CLASSES,
+    LEARNED,
+    check_agent,
+    config_class,
+    default_config,
+    make_trainer,
+)
+from scenerep.scenarios.catalog import get_scenario
+from scenerep.training.config import TrainConfig
+
+SPEC_SECTIONS = ("name", "description", "grid", "variants", "train", "settings", "evaluate", "resources", "estimate")
+CHECKPOINTS = ("best", "last")
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """The evaluations run after a trial's training."""
+
+    checkpoints: tuple[str, ...] = ("best", "last")
+    split: str = "test"
+    episodes: int = 50
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One cell of the grid: what to train and how to evaluate it."""
+
+    id: str
+    agent: str
+    scenario: str
+    seed: int
+    variant: str | None
+    train: dict[str, Any]
+    """TrainConfig fields (agent, scenario and seed included)."""
+    settings: dict[str, Any]
+    """The agent's own settings (its config class's fields)."""
+    evaluate: EvalSpec
+
+    @property
+    def learned(self) -> bool:
+        return self.agent in LEARNED
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Trial:
+        ev = data["evaluate"]
+        return cls(**{**data, "evaluate": EvalSpec(tuple(ev["checkpoints"]), ev["split"], int(ev["episodes"]))})
+
+
+@dataclass
+class Sweep:
+    """A spec read from TOML, expanded into its trials."""
+
+    name: str
+    path: Path
+    trials: list[Trial]
+    cpus_per_trial: float = 1.0
+    gpus_per_trial: float = 0.0
+    steps_per_s: dict[str, float] = field(default_factory=dict)
+    spec: dict[str, Any] = field(default_factory=dict)
+
+
+def _list(spec: dict, key: str, path: Path) -> list:
+    value = spec.get(key)
+    if not isinstance(value, list) or not value:
+        raise ValueError(f"{path}: [grid] {key} must be a non-empty list")
+    return value
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and check a sweep spec: every agent, scenario, option and value is validated
+    here, before any trial starts (each trial's configs are built once as a check)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"sweep spec {path} does not exist")
+    try:
+        spec = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    unknown = sorted(set(spec) - set(SPEC_SECTIONS))
+    if unknown:
+        raise ValueError(f"{path}: unknown section(s) {unknown}; valid: {', '.join(SPEC_SECTIONS)}")
+    grid = spec.get("grid") or {}
+    agents = [check_agent(a) for a in _list(grid, "agents", path)]
+    if "dt" in agents:
+        raise ValueError(f"{path}: agent 'dt' learns offline from a collected dataset; sweep its source runs, "
+                         "then `scenerep collect` and `scenerep train --agent dt`")
+    scenarios = [get_scenario(s).name for s in _list(grid, "scenarios", path)]
+    seeds = [int(s) for s in _list(grid, "seeds", path)]
+    variants = [(v.get("name"), dict(v.get("settings") or {})) for v in spec.get("variants") or [{}]]
+    if len(variants) > 1 or variants[0][0] is not None:
+        names = [n for n, _ in variants]
+        if any(not n for n in names) or len(set(names)) != len(names):
+            raise ValueError(f"{path}: every [[variants]] needs a unique name, got {names}")
+    train = dict(spec.get("train") or {})
+    for key in ("agent", "scenario", "seed"):
+        if key in train:
+            raise ValueError(f"{path}: [train] {key} is set by [grid]")
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    bad = sorted(set(train) - train_fields)
+    if bad:
+        raise ValueError(f"{path}: [train] has no field(s) {bad}; valid: {', '.join(sorted(train_fields))}")
+    settings = dict(spec.get("settings") or {})
+    per_agent = {k: settings.pop(k) for k in list(settings) if isinstance(settings[k], dict)}
+    known = {f.name for cls in CONFIG_CLASSES for f in dataclasses.fields(cls)}
+    for key in {*settings, *(k for v in variants for k in v[1])}:
+        if key not in known:
+            raise ValueError(f"{path}: {key!r} is no agent setting; see `scenerep train --help`")
+    for agent in per_agent:
+        if agent not in agents:
+            raise ValueError(f"{path}: [settings.{agent}] names an agent not in [grid] agents {agents}")
+    ev = spec.get("evaluate") or {}
+    evaluate = EvalSpec(tuple(ev.get("checkpoints", EvalSpec.checkpoints)), ev.get("split", "test"),
+                        int(ev.get("episodes", 50)))
+    if not set(evaluate.checkpoints) <= set(CHECKPOINTS) or not evaluate.checkpoints:
+        raise ValueError(f"{path}: [evaluate] checkpoints must be some of {CHECKPOINTS}")
+    if evaluate.episodes < 1:
+        raise ValueError(f"{path}: [evaluate] episodes must be >= 1, got {evaluate.episodes}")
+
+    trials = []
+    for agent in agents:
+        for scenario in scenarios:
+            for seed in seeds:
+                for variant, overrides in variants:
+                    trial_id = f"{agent}_{scenario}_s{seed}" + (f"_{variant}" if variant else "")
+                    own: dict[str, Any] = {}
+                    if agent in LEARNED:
+                        fields_ = {f.name for f in dataclasses.fields(config_class(agent))}
+                        own = {k: v for k, v in {**settings, **overrides}.items() if k in fields_}
+                        own.update(per_agent.get(agent, {}))
+                        missing = sorted(set(per_agent.get(agent, {})) - fields_)
+                        if missing:
+                            raise ValueError(f"{path}: [settings.{agent}] has no field(s) {missing}")
+                    trial = Trial(trial_id, agent, scenario, seed, variant,
+                                  {**train, "agent": agent, "scenario": scenario, "seed": seed}, own, evaluate)
+                    if trial.learned:
+                        trial_configs(trial)  # a bad value fails now, not hours into the sweep
+                    trials.append(trial)
+    resources = spec.get("resources") or {}
+    return Sweep(spec.get("name") or path.stem, path, trials, float(resources.get("cpus_per_trial", 1.0)),
+                 float(resources.get("gpus_per_trial", 0.0)),
+                 {k: float(v) for k, v in (spec.get("estimate") or {}).get("steps_per_s", {}).items()}, spec)
+
+
+def trial_configs(trial: Trial) -> tuple[TrainConfig, Any]:
+    """The TrainConfig and agent config of a learned trial."""
+    train = TrainConfig(**trial.train)
+    return train, default_config(trial.agent, **trial.settings)
+
+
+def select(trials: Sequence[Trial], only: Iterable[str]) -> list[Trial]:
+    """Trials matching every `key=value` filter (keys: id, agent, scenario, seed, variant)."""
+    out = list(trials)
+    for item in only:
+        key, sep, value = item.partition("=")
+        if not sep or key not in ("id", "agent", "scenario", "seed", "variant"):
+            raise ValueError(f"--only takes KEY=VALUE with KEY one of id, agent, scenario, seed, variant; got {item!r}")
+        out = [t for t in out if str(getattr(t, key)) == value]
+    return out
+
+
+# ---------------------------------------------------------------------- trial folders
+def trial_dir(root: Path, trial: Trial) -> Path:
+    return Path(root) / "trials" / trial.id
+
+
+def eval_dir(root: Path, trial: Trial, checkpoint: str | None) -> Path:
+    name = f"eval_{trial.evaluate.split}" + (f"_{checkpoint}" if checkpoint else "")
+    return trial_dir(root, trial) / name
+
+
+def trained_steps(run: Path) -> int:
+    """Agent steps of a run folder's last checkpoint (0 when it has none)."""
+    from scenerep.training.checkpoint import load_checkpoint
+    from scenerep.training.run_folder import last_checkpoint_dir
+
+    d = last_checkpoint_dir(run / "checkpoints")
+    if not (d / "agent.pt").exists():
+        return 0
+    return int(load_checkpoint(d / "agent.pt").meta["counters"]["step"])
+
+
+def trial_status(root: Path, trial: Trial) -> str:
+    """done, partial (N steps) or new."""
+    d = trial_dir(root, trial)
+    if (d / "DONE").exists():
+        return "done"
+    steps = trained_steps(d / "run") if trial.learned else 0
+    return f"partial ({steps} steps)" if steps else "new"
+
+
+def run_trial(root: Path, trial: Trial, device: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train (or resume) and evaluate one trial; skips what is already done. Returns the
+    DONE record (also written to OUT/trials/<trial>/DONE)."""
+    d = trial_dir(root, trial)
+    done = d / "DONE"
+    if done.exists():
+        return json.loads(done.read_text())
+    d.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    record: dict[str, Any] = {"trial": trial.id, "agent": trial.agent, "scenario": trial.scenario,
+                              "seed": trial.seed, "variant": trial.variant, "evaluations": {}}
+    if trial.learned:
+        run = d / "run"
+        train, agent_cfg = trial_configs(trial)
+        if device is not None:
+            train.device = device
+        resumed_from = trained_steps(run)
+        record["resumed_from_step"] = resumed_from
+        if resumed_from < train.steps:
+            if progress:
+                print(f"[{trial.id}] {'resuming at step ' + str(resumed_from) if resumed_from else 'starting'}"
+                      f" ({train.steps} steps)", flush=True)
+            resume = (run / "checkpoints" / "last").exists() or (run / "checkpoints" / "last.old").exists()
+            counters = make_trainer(train, agent_cfg, run, resume=resume, progress=progress, label=trial.id).train()
+            record["best_success"] = counters.best_success
+            record["steps"] = counters.step
+        for ckpt in trial.evaluate.checkpoints:
+            out = eval_dir(root, trial, ckpt)
+            if not (out / "eval.json").exists():
+                evaluate_run(run, ckpt, split=trial.evaluate.split, episodes=trial.evaluate.episodes,
+                             out_dir=out, device=device or "auto", progress=False)
+            record["evaluations"][ckpt] = json.loads((out / "eval.json").read_text())["success_rate"]
+    else:
+        out = eval_dir(root, trial, None)
+        if not (out / "eval.json").exists():
+            evaluate_rule_based(trial.agent, trial.scenario, backend=trial.train.get("backend", "highway"),
+                                split=trial.evaluate.split, episodes=trial.evaluate.episodes, out_dir=out,
+                                frame_skip=int(trial.train.get("frame_skip", 1)),
+                                backend_kwargs=trial.train.get("backend_kwargs"), progress=False)
+        record["evaluations"]["rule_based"] = json.loads((out / "eval.json").read_text())["success_rate"]
+    record["wall_s"] = time.time() - t0
+    if progress:
+        print(f"[{trial.id}] done: test success " + ", ".join(f"{k} {v:.2f}" for k, v in record["evaluations"].items()),
+              flush=True)
+    atomic_write(done, lambda f: f.write(json.dumps(record, indent=2).encode()))
+    return record
+
+
+# ---------------------------------------------------------------------- planning
+def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[float, dict[str, float]]:
+    """CPU-hours still to train, from each agent's steps/s: measured in this sweep's own
+    trials (median of their progress.csv `steps_per_s`), else the spec's [estimate]."""
+    import csv
+    import statistics
+
+    measured: dict[str, list[float]] = {}
+    for t in sweep.trials:
+        p = trial_dir(root, t) / "run" / "progress.csv"
+        if p.exists():
+            with open(p, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if r.get("steps_per_s")]
+            measured.setdefault(t.agent, []).extend(float(r["steps_per_s"]) for r in rows[1:])
+    rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in measured.items() if v}}
+    hours = 0.0
+    for t in trials:
+        if not t.learned or trial_status(root, t) == "done":
+            continue
+        remaining = int(t.train.get("steps", TrainConfig.steps)) - trained_steps(trial_dir(root, t) / "run")
+        rate = rates.get(t.agent)
+        if rate:
+            hours += remaining / rate / 3600 * sweep.cpus_per_trial
+    return hours, rates
+
+
+def plan(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> str:
+    """The --dry-run listing: each trial with its status, then the expected CPU-hours."""
+    lines = [f"sweep {sweep.name}: {len(trials)} trial(s) in {root}"]
+    for t in trials:
+        steps = t.train.get("steps", TrainConfig.steps) if t.learned else "-"
+        lines.append(f"  {t.id:<40} {trial_status(root, t):<22} steps {steps}")
+    hours, rates = estimate_hours(root, sweep, trials)
+    unknown = sorted({t.agent for t in trials if t.learned and t.agent not in rates})
+    lines.append(f"expected: {hours:.1f} CPU-hours of training at steps/s " +
+                 (", ".join(f"{a} {r:.0f}" for a, r in sorted(rates.items())) or "(none measured)") +
+                 (f"; no steps/s known for {', '.join(unknown)} (add [estimate] steps_per_s)" if unknown else ""))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- Ray Tune
+def _tune_trial(config: dict[str, Any]) -> dict[str, Any]:
+    """A Ray Tune function trainable: one trial of the grid."""
+    trial = Trial.from_dict(json.loads(config["trial"]))
+    record = run_trial(Path(config["root"]), trial, device=config.get("device"))
+    return {"best_success": record.get("best_success", float("nan")),
+            **{f"test_success_{k}": v for k, v in record["evaluations"].items()}}
+
+
+def run_sweep(sweep: Sweep, root: Path, trials: Sequence[Trial], *, address: str | None = None,
+              max_concurrent: int | None = None, device: str | None = None) -> list[dict[str, Any]]:
+    """Run the unfinished `trials` as Ray Tune trials (local Ray unless `address`); returns
+    the DONE records of all `trials`."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "sweep.json").write_text(json.dumps({"name": sweep.name, "spec_path": str(sweep.path), "spec": sweep.spec,
+                                                 "trials": [t.id for t in sweep.trials]}, indent=2) + "\n")
+    pending = [t for t in trials if trial_status(root, t) != "done"]
+    for t in trials:
+        if t not in pending:
+            print(f"[{t.id}] done already: skipped", flush=True)
+    if pending:
+        os.environ.setdefault("RAY_DEDUP_LOGS", "0")  # every trial's progress lines, not "repeated 4x"
+        import ray
+        from ray import tune
+
+        if not ray.is_initialized():
+            ray.init(address=address, include_dashboard=False, log_to_driver=True)
+        gpus = sweep.gpus_per_trial if device == "cuda" else 0.0
+        if device == "cuda" and not gpus:
+            gpus = 1.0
+        trainable = tune.with_resources(_tune_trial, {"cpu": sweep.cpus_per_trial, "gpu": gpus})
+        tuner = tune.Tuner(
+            trainable,
+            param_space={"trial": tune.grid_search([json.dumps(t.to_dict()) for t in pending]), "root": str(root.resolve()),
+                         "device": device},
+            tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or 0),
+            run_config=tune.RunConfig(name=f"{sweep.name}_{time.strftime('%Y%m%d-%H%M%S')}",
+                                      storage_path=str((root / "ray").resolve()), verbose=0,
+                                      failure_config=tune.FailureConfig(max_failures=0)),
+        )
+        results = tuner.fit()
+        errors = [r.error for r in results if r.error is not None]
+        if errors:
+            raise RuntimeError(f"{len(errors)} trial(s) failed; first: {errors[0]}")
+    return [json.loads((trial_dir(root, t) / "DONE").read_text()) for t in trials]

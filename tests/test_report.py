@@ -1,0 +1,291 @@
+"""`scenerep report`: the paper's tables from run folders and eval.json files written here."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from scenerep.analysis.report import build_report, discover, load_paper
+from scenerep.cli.report import add_parser
+from scenerep.evaluation import wilson_interval
+from scenerep.runs import flat_settings
+
+REPS = 200  # bootstrap resamples: enough to test, fast
+
+
+def _rliable_imports() -> bool:
+    try:
+        from rliable import library, metrics  # noqa: F401
+    except Exception:  # noqa: BLE001 - any import failure means the report runs without it
+        return False
+    return True
+
+
+def _run(root: Path, agent: str, scenario: str, seed: int, steps: int = 1000, success: float = 0.5,
+         traffic: dict | None = None, layout: str = "run", **agent_settings) -> Path:
+    """A run folder: config.json and progress.csv (success rate `success` at every row).
+    layout "run": ROOT/NAME; "trial": ROOT/trials/NAME/run (the sweep engine's)."""
+    name = f"{agent}_{scenario}_s{seed}_{'_'.join(f'{k}{v}' for k, v in agent_settings.items())}"
+    run = root / "trials" / name / "run" if layout == "trial" else root / name
+    run.mkdir(parents=True)
+    cfg = {"train": {"agent": agent, "scenario": scenario, "backend": "highway", "seed": seed, "steps": steps,
+                     "out": str(run), "backend_kwargs": dict(traffic or {})},
+           "agent": {"lr": 1e-4, "init_alpha": 1.0, **agent_settings},
+           "env": {"scenario": scenario, "backend": "highway", "backend_kwargs": dict(traffic or {})}}
+    (run / "config.json").write_text(json.dumps(cfg))
+    with open(run / "progress.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "episodes", "success_rate", "collision_rate", "stagnation_rate"])
+        for step in range(200, steps + 1, 200):
+            w.writerow([step, step // 40, success, 1 - success, 0.0])
+    return run
+
+
+def _evaluate(run: Path | None, successes: int, episodes: int = 50, split: str = "test", which: str = "best",
+              record_run: bool = True, folder: Path | None = None, agent: str | None = None,
+              scenario: str | None = None, collisions: int | None = None, time_s: float = 12.0) -> Path:
+    """An eval.json as `scenerep evaluate` writes it: RUN/eval_<split>_<which>/ (a trial's:
+    TRIAL/eval_<split>_<which>/ beside TRIAL/run), or `folder` for a rule-based driver."""
+    cfg = json.loads((run / "config.json").read_text()) if run is not None else None
+    collisions = episodes - successes if collisions is None else collisions
+    summary = {"agent": agent or cfg["train"]["agent"], "scenario": scenario or cfg["train"]["scenario"],
+               "backend": "highway", "split": split, "seed": 0, "episodes": episodes,
+               "success_rate": successes / episodes, "collision_rate": collisions / episodes,
+               "stagnation_rate": (episodes - successes - collisions) / episodes, "off_route_rate": 0.0,
+               "sim_errors": 0, "success_ci95": list(wilson_interval(successes, episodes)),
+               "completion_time_s": {"mean": time_s, "std": 1.0} if successes else None,
+               "env": {"backend_kwargs": (cfg or {}).get("env", {}).get("backend_kwargs", {})}}
+    if record_run and cfg is not None:
+        summary["run"] = {"seed": cfg["train"]["seed"], "checkpoint": {"which": which, "step": 1000},
+                          "settings": flat_settings(cfg)}
+    if folder is None:
+        base = run.parent if run.name == "run" else run
+        folder = base / f"eval_{split}_{which}"
+    folder.mkdir(parents=True)
+    (folder / "eval.json").write_text(json.dumps(summary))
+    return folder / "eval.json"
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_cells_average_seeds_with_the_pooled_wilson_interval_and_the_papers_numbers(tmp_path):
+    root = tmp_path / "runs"
+    for seed, successes in ((0, 40), (1, 30)):
+        run = _run(root, "scenerep", "left_turn", seed)
+        _evaluate(run, successes)
+        _evaluate(run, successes - 10, which="last")
+    _evaluate(_run(root, "mst", "left_turn", 0), 25)
+    rdm = _evaluate(None, 1, agent="rdm", scenario="left_turn", folder=root / "rule_based" / "rdm" / "left_turn")
+    _evaluate(None, 20, agent="careful", scenario="overtake", folder=root / "rule_based" / "careful" / "overtake")
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+
+    rows = {(r["method"], r["scenario"]): r for r in _rows(tmp_path / "report" / "table3_test_best.csv")}
+    assert set(rows) == {("scenerep", "left_turn"), ("mst", "left_turn"), ("rdm", "left_turn"),
+                         ("careful", "overtake")}
+    assert summary.cells == 4 and summary.runs == 3 and summary.skipped == 0
+    sr = rows[("scenerep", "left_turn")]
+    assert sr["seeds"] == "2" and sr["seed_list"] == "0 1" and sr["episodes"] == "100"
+    assert float(sr["success_mean"]) == pytest.approx(70) and float(sr["success_std"]) == pytest.approx(14.1421, 1e-3)
+    lo, hi = wilson_interval(70, 100)  # the pooled episodes of both seeds
+    assert float(sr["success_wilson_lo"]) == pytest.approx(100 * lo, abs=1e-3)
+    assert float(sr["success_wilson_hi"]) == pytest.approx(100 * hi, abs=1e-3)
+    assert sr["fewer_seeds_than_paper"] == "True" and sr["paper_method"] == "Proposed" and sr["paper_success"] == "94"
+    if _rliable_imports():  # the bootstrap mean of two seeds lies between them
+        assert 60 <= float(sr["success_bootstrap_lo"]) <= float(sr["success_bootstrap_hi"]) <= 80
+    else:
+        assert sr["success_bootstrap_lo"] == ""
+    assert rows[("mst", "left_turn")]["seeds"] == "1" and rows[("mst", "left_turn")]["success_std"] == ""
+    assert rows[("rdm", "left_turn")]["paper_success"] == "2"  # the paper's RDM
+    assert rows[("careful", "overtake")]["paper_method"] == ""  # neither in the paper
+    last = {(r["method"], r["scenario"]): r for r in _rows(tmp_path / "report" / "table3_test_last.csv")}
+    assert float(last[("scenerep", "left_turn")]["success_mean"]) == pytest.approx(50)
+    assert last[("rdm", "left_turn")]["evaluations"] == str(Path(*rdm.parts[-5:]))  # in both tables
+
+    md = summary.path.read_text()
+    assert "**70 ± 14** / 30 ± 14 / 0 ± 0<br>2 seeds† · W [" in md
+    assert "paper 94 / 4 / 0" in md and "paper 2 / 54 / 44" in md
+    assert "Table V" not in md.split("## The paper's numbers")[0]  # no ablation run: no Table V
+    assert not list((tmp_path / "report").glob("table5_*.csv"))
+    times = {r["method"]: r for r in _rows(tmp_path / "report" / "table4_test_best.csv")}
+    assert float(times["scenerep"]["time_mean_s"]) == 12.0 and times["scenerep"]["paper_mean_s"] == "12.5"
+    # The training curves: both scenerep seeds log 0.5 at every row, mst too; one PNG per scenario.
+    assert (tmp_path / "report" / "curves_highway_left_turn.png").read_bytes()[:4] == b"\x89PNG"
+    curve = [r for r in _rows(tmp_path / "report" / "curves_highway_left_turn.csv") if r["method"] == "scenerep"]
+    assert curve and all(float(r["success_mean"]) == 0.5 and r["seeds"] == "2" for r in curve)
+
+
+def test_variants_ablations_tg_and_the_aggregate(tmp_path):
+    root = tmp_path / "runs"
+    for seed, (a, b) in enumerate(((40, 45), (30, 35))):
+        _evaluate(_run(root, "scenerep", "left_turn", seed, init_alpha=0.1), a)
+        _evaluate(_run(root, "scenerep", "left_turn", seed, init_alpha=0.1, slt_horizon=5), b)
+        _evaluate(_run(root, "mst", "left_turn", seed, success=0.2 + 0.2 * seed), 20 + seed)
+    _evaluate(_run(root, "mst-no-routes", "left_turn", 0), 10)
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+    md = summary.path.read_text()
+    methods = {r["method"] for r in _rows(tmp_path / "report" / "table3_test_best.csv")}
+    # init_alpha 0.1 is every scenerep run's: only slt_horizon tells them apart (5 is off its default, 3)
+    assert methods == {"scenerep", "scenerep (slt_horizon 5)", "mst", "mst-no-routes"}
+    ablation = {r["method"]: r for r in _rows(tmp_path / "report" / "table5_test_best.csv")}
+    assert ablation["mst-no-routes"]["paper_column"] == "N" and ablation["mst-no-routes"]["paper_success"] == "56"
+    assert ablation["mst"]["paper_column"] == "MST" and "## Table V: ablations" in md
+    tg = _rows(tmp_path / "report" / "tg_success.csv")
+    assert [(r["slt_horizon"], float(r["success_mean"])) for r in tg] == [("3", 70.0), ("5", 80.0)]
+    assert (tmp_path / "report" / "tg_success.png").exists()
+    curve = [r for r in _rows(tmp_path / "report" / "curves_highway_left_turn.csv") if r["method"] == "mst"]
+    # mst's seeds log 0.2 and 0.4: mean 0.3, standard error std / sqrt(2) = 0.1
+    assert float(curve[0]["success_mean"]) == pytest.approx(0.3) and float(curve[0]["success_se"]) == pytest.approx(0.1)
+    if not _rliable_imports():
+        assert "rliable could not be imported" in md and not list((tmp_path / "report").glob("aggregate_*"))
+        return
+    poi = {r["method"]: r for r in _rows(tmp_path / "report" / "aggregate_improvement_test_best.csv")}
+    ref = "scenerep"  # tied on evaluations with the slt_horizon 5 one: the first
+    assert all(r["reference"] == ref for r in poi.values())
+    assert float(poi["mst"]["p_improvement"]) == 1.0 and poi["mst"]["p_lo"] != ""  # 80, 60 against 42, 40
+    # 80 > 70 is the one win of four pairs against 90, 70
+    assert float(poi["scenerep (slt_horizon 5)"]["p_improvement"]) == 0.25
+    assert poi["mst-no-routes"]["p_lo"] == ""  # one seed: no interval
+    iqm = {r["method"]: r for r in _rows(tmp_path / "report" / "aggregate_iqm_test_best.csv")}
+    assert float(iqm["mst"]["iqm_success"]) == pytest.approx(41.0)
+
+
+def test_broken_files_are_skipped_with_a_reason_and_not_counted(tmp_path):
+    root = tmp_path / "runs"
+    good = _run(root, "scenerep", "left_turn", 0)
+    _evaluate(good, 40)
+    bad_json = _evaluate(_run(root, "scenerep", "left_turn", 1), 30)
+    bad_json.write_text('{"agent": "scenerep", ')
+    empty = _evaluate(_run(root, "scenerep", "left_turn", 2), 0, episodes=1)
+    data = json.loads(empty.read_text())
+    data["episodes"] = 0
+    empty.write_text(json.dumps(data))
+    no_key = _evaluate(_run(root, "scenerep", "left_turn", 3), 30)
+    data = json.loads(no_key.read_text())
+    del data["collision_rate"]
+    no_key.write_text(json.dumps(data))
+    no_config = _run(root, "scenerep", "left_turn", 4)
+    no_config_eval = _evaluate(no_config, 50)  # its run block would say seed 4
+    (no_config / "config.json").unlink()
+    partial = _run(root, "mst", "left_turn", 0)
+    (partial / "progress.csv").unlink()
+    not_evaluated = _run(root, "mst", "left_turn", 1)
+    unnamed = _evaluate(_run(root, "mst", "left_turn", 2), 30, record_run=False, folder=root / "somewhere")
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+
+    skipped = {r["path"]: r["reason"] for r in _rows(tmp_path / "report" / "skipped.csv")}
+
+    def reason(path: Path) -> str:  # paths show as relative to the folder given, its name first
+        return skipped[str(Path(root.name) / path.relative_to(root))]
+
+    assert "not valid JSON" in reason(bad_json)
+    assert "0 episodes" in reason(empty)
+    assert "lacks collision_rate" in reason(no_key)
+    assert "without config.json" in reason(no_config)
+    assert "is skipped" in reason(no_config_eval)  # its run folder is
+    assert "no progress.csv" in reason(partial)
+    assert "no evaluation beside it" in reason(not_evaluated)
+    assert "seed is unknown" in reason(unnamed)
+    assert "its evaluations are skipped" in reason(bad_json.parent.parent)  # in no table either
+    assert summary.skipped == 8 + 4  # and the runs of bad_json, empty, no_key and unnamed (evaluated elsewhere)
+    rows = _rows(tmp_path / "report" / "table3_test_best.csv")
+    assert [(r["method"], r["seeds"], r["seed_list"]) for r in rows] == [("scenerep", "1", "0")]  # only the good one
+    md = summary.path.read_text()
+    assert "## Skipped" in md and "not valid JSON" in md
+
+
+def test_sweep_layout_duplicates_and_older_eval_json(tmp_path):
+    root = tmp_path / "sweep"
+    a = _run(root, "mst", "left_turn", 0, layout="trial", lr=3e-4)
+    (a / "policy.pt").write_bytes(b"weights")
+    kept = _evaluate(a, 40, episodes=100)
+    twin = _evaluate(_run(root / "again", "mst", "left_turn", 0, layout="trial", lr=3e-4), 10)  # seed 0 again
+    old = _run(root, "mst", "left_turn", 1, lr=3e-4)
+    _evaluate(old, 30, record_run=False)  # before eval.json named its run: from the folder above and its name
+    _evaluate(old, 30, record_run=False, folder=old / "eval_other")  # no checkpoint in its name
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+
+    rows = _rows(tmp_path / "report" / "table3_test_best.csv")
+    assert [(r["method"], r["seed_list"], r["episodes"]) for r in rows] == [("mst", "0 1", "150")]
+    assert float(rows[0]["success_mean"]) == pytest.approx(50)  # 40% of 100 and 60% of 50
+    dup = _rows(tmp_path / "report" / "duplicates.csv")
+    assert len(dup) == 1 and summary.duplicates == 1
+    assert dup[0]["counted"].endswith(str(Path(*kept.parts[-4:]))) and dup[0]["set_aside"].endswith(
+        str(Path(*twin.parts[-4:])))
+    runs = {Path(r["run"]).parent.name if Path(r["run"]).name == "run" else Path(r["run"]).name: r
+            for r in _rows(tmp_path / "report" / "runs.csv")}
+    assert runs[a.parent.name]["weights"] == "policy.pt" and runs[a.parent.name]["evaluations"] == "test/best"
+    assert runs[old.name]["weights"] == "" and runs[old.name]["steps"] == "1000"
+    skipped = _rows(tmp_path / "report" / "skipped.csv")
+    assert len(skipped) == 1 and "checkpoint unknown" in skipped[0]["reason"]
+
+
+def test_cli_writes_the_report_and_names_errors(tmp_path, capsys):
+    root = tmp_path / "runs"
+    _evaluate(_run(root, "scenerep", "left_turn", 0), 40)
+    parser = argparse.ArgumentParser(prog="scenerep")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["report", str(root), "--out", str(tmp_path / "rep"), "--reps", str(REPS)])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out == [str(tmp_path / "rep" / "report.md"), "1 cells, 1 runs, 0 skipped, 0 duplicates set aside"]
+    for name in ("report.md", "table3_test_best.csv", "table3_test_last.csv", "table4_test_best.csv", "runs.csv",
+                 "skipped.csv", "duplicates.csv", "curves_highway_left_turn.png"):
+        assert (tmp_path / "rep" / name).is_file(), name
+    with pytest.raises(ValueError, match="none of the folders exists"):
+        build_report([tmp_path / "nowhere"], tmp_path / "x")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no eval.json and no run folder"):
+        discover([tmp_path / "empty"])
+
+
+def test_paper_numbers_map_to_our_agents():
+    paper = load_paper()
+    assert paper["methods"]["SAC"] == "sac-lstm" and paper["agent_to_paper"]["scenerep"] == "Proposed"
+    rows = paper["tables"]["test_results"]["rows"]
+    assert rows["MST"]["roundabout_c"] == {"success": 66, "collision": 34, "stagnation": 0}
+    assert paper["tables"]["completion_time"]["rows"]["DT"]["roundabout_c"] == {"mean": 50.1, "std": 6.7}
+    assert paper["tables"]["ablations"]["rows"]["N-SLT"]["double_merge"] == {"success": 80, "collision": 20}
+    from scenerep.registry import AGENTS
+
+    assert set(paper["methods"].values()) <= set(AGENTS)
+
+
+def test_without_rliable_the_report_says_what_it_skipped(tmp_path, monkeypatch):
+    from scenerep.analysis import report
+
+    monkeypatch.setattr(report, "_rliable", lambda: None)  # as where rliable is not installed
+    root = tmp_path / "runs"
+    for seed, successes in ((0, 40), (1, 30)):
+        _evaluate(_run(root, "scenerep", "left_turn", seed), successes)
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+    md = summary.path.read_text()
+    assert "rliable could not be imported" in md and "Skipped: rliable could not be imported" in md
+    (row,) = _rows(tmp_path / "report" / "table3_test_best.csv")
+    assert row["success_bootstrap_lo"] == "" and row["success_wilson_lo"] != ""
+    assert " · B [" not in md and not list((tmp_path / "report").glob("aggregate_*"))
+
+
+def test_readme_block_is_replaced_between_its_markers(tmp_path):
+    from scenerep.analysis.report import README_BEGIN, README_END, readme_block, update_readme
+
+    report = "# Results report\n\n## Table III: test results (best checkpoint)\n\nintro\n\n### highway backend\n\n" \
+             "| method | left_turn |\n|---|---|\n| `mst` | **78** |\n\n## Table III: test results (last checkpoint)\n"
+    block = readme_block(report, "results/report")
+    assert block.startswith(README_BEGIN) and block.endswith(README_END)
+    assert "#### highway backend" in block and "**78**" in block and "last checkpoint" not in block
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\nbefore\n{README_BEGIN}\nstale table\n{README_END}\nafter\n")
+    update_readme(readme, block)
+    text = readme.read_text()
+    assert "stale table" not in text and "**78**" in text and text.startswith("# x\n\nbefore\n")
+    assert text.endswith("after\n") and text.count(README_BEGIN) == 1
+    readme.write_text("no markers\n")
+    with pytest.raises(ValueError, match="no generated report block"):
+        update_readme(readme, block)

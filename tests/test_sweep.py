@@ -1,0 +1,156 @@
+"""`scenerep sweep`: specs are checked before anything runs, and a sweep killed mid-way
+(its machine gone: every process, Ray's included, SIGKILLed) finishes on a restart, each
+unfinished trial resumed from its checkpoint and the finished one not run again."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from scenerep.sweep import load_sweep, plan, select, trial_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENTS = ROOT / "experiments"
+
+SMALL = """
+name = "kill"
+[grid]
+agents = ["mst"]
+scenarios = ["overtake"]
+seeds = [0, 1]
+[train]
+steps = 400
+frame_skip = 3
+log_every = 50
+checkpoint_every = 1
+overlap = false
+[settings]
+warmup_steps = 60
+batch_size = 8
+buffer_size = 600
+width = 16
+heads = 2
+critic_hidden = [16]
+actor_hidden = [16]
+[evaluate]
+checkpoints = ["last"]
+episodes = 2
+"""
+
+
+@pytest.mark.parametrize("spec", sorted(EXPERIMENTS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_specs_load(spec):
+    sweep = load_sweep(spec)
+    assert sweep.trials and len({t.id for t in sweep.trials}) == len(sweep.trials)
+
+
+def test_the_paper_grids():
+    table2 = load_sweep(EXPERIMENTS / "table2.toml")
+    assert {t.scenario for t in table2.trials} == {"left_turn", "double_merge", "roundabout_a", "roundabout_b",
+                                                  "roundabout_c"}
+    assert {t.seed for t in table2.trials} == set(range(5))
+    assert all(t.train["steps"] == 100_000 for t in table2.trials if t.learned)
+    tg = load_sweep(EXPERIMENTS / "tg_sweep.toml")
+    assert sorted({t.settings["slt_horizon"] for t in tg.trials}) == [0, 3, 5, 10, 20]
+    ppo = select(table2.trials, ["agent=ppo", "scenario=left_turn", "seed=0"])
+    assert len(ppo) == 1 and "init_alpha" not in ppo[0].settings  # a SAC setting is not given to PPO
+
+
+@pytest.mark.parametrize("text, match", [
+    ("[grid]\nagents=['nope']\nscenarios=['overtake']\nseeds=[0]\n", "unknown agent 'nope'"),
+    ("[grid]\nagents=['mst']\nscenarios=['nowhere']\nseeds=[0]\n", "nowhere"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[settings]\nlearning_rate=1\n", "learning_rate"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train]\nstep=5\n", r"\[train\] has no field"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[gird]\n", "unknown section"),
+    ("[grid]\nagents=['dt']\nscenarios=['overtake']\nseeds=[0]\n", "offline"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[settings]\nwidth=15\nheads=2\n", "divisible"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\n", "seeds must be a non-empty list"),
+    ("[grid\n", "not valid TOML"),
+])
+def test_bad_specs_fail_before_anything_runs(tmp_path, text, match):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        load_sweep(spec)
+
+
+def test_dry_run_lists_trials_and_hours(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text(SMALL + "[estimate]\nsteps_per_s = { mst = 40 }\n")
+    sweep = load_sweep(spec)
+    text = plan(tmp_path / "out", sweep, sweep.trials)
+    assert "mst_overtake_s0" in text and "mst_overtake_s1" in text and "new" in text
+    assert f"{2 * 400 / 40 / 3600:.1f} CPU-hours" in text
+    with pytest.raises(ValueError, match="--only"):
+        select(sweep.trials, ["colour=red"])
+
+
+def _descendants(pid: int) -> list[int]:
+    import psutil  # comes with ray
+
+    try:
+        return [p.pid for p in psutil.Process(pid).children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _rows(run: Path) -> list[dict]:
+    with open(run / "progress.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_killed_sweep_resumes_unfinished_trials_and_skips_finished(tmp_path):
+    pytest.importorskip("ray")
+    spec = tmp_path / "kill.toml"
+    spec.write_text(SMALL)
+    out = tmp_path / "sweep"
+    sweep = load_sweep(spec)
+    first, second = (trial_dir(out, t) for t in sweep.trials)
+    cmd = [sys.executable, "-m", "scenerep.cli", "sweep", str(spec), "--out", str(out), "--max-concurrent", "1"]
+    env = {**os.environ, "RAY_DEDUP_LOGS": "0"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    victims: set[int] = set()
+    deadline = time.monotonic() + 240
+    try:
+        while time.monotonic() < deadline:  # one trial done, the other part-way with a checkpoint
+            victims.update(_descendants(proc.pid))
+            done = [d for d in (first, second) if (d / "DONE").exists()]
+            running = [d for d in (first, second) if not (d / "DONE").exists()
+                       and (d / "run" / "checkpoints" / "last" / "agent.pt").exists()]
+            if len(done) == 1 and running and len(_rows(running[0] / "run")) >= 2:
+                break
+            assert proc.poll() is None, proc.stdout.read().decode()
+            time.sleep(0.05)
+        else:
+            pytest.fail("the sweep did not reach one finished and one part-trained trial in time")
+    finally:
+        victims.update(_descendants(proc.pid))
+        for pid in [proc.pid, *victims]:  # the machine dies: every process of the sweep at once
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        proc.wait()
+    finished, cut = done[0], running[0]
+    before = (finished / "DONE").read_text(), (finished / "DONE").stat().st_mtime_ns
+    finished_rows = _rows(finished / "run")
+    time.sleep(1)  # let the killed processes' file handles go
+
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert f"[{finished.name}] done already: skipped" in again.stdout
+    assert ((finished / "DONE").read_text(), (finished / "DONE").stat().st_mtime_ns) == before
+    assert _rows(finished / "run") == finished_rows
+    record = json.loads((cut / "DONE").read_text())
+    assert record["resumed_from_step"] > 0  # continued from its checkpoint, not from scratch
+    steps = [int(r["step"]) for r in _rows(cut / "run")]
+    assert steps == list(range(50, 401, 50))  # every row once: nothing repeated or lost
+    assert (cut / "eval_test_last" / "eval.json").exists()
