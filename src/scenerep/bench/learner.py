@@ -23,6 +23,7 @@ from torch import Tensor, nn
 
 from scenerep.agents.sac import SACConfig
 from scenerep.data.replay import ReplayBuffer
+from scenerep.envs.action import ACTION_DIM
 from scenerep.registry import build_agent
 from scenerep.scene.spaces import (
     CANDIDATE_ROUTES,
@@ -109,7 +110,7 @@ def fill_replay(
 class MLPSAC:
     """Plain SAC (CleanRL-style) with 256x256 MLPs on the flattened state: the baseline."""
 
-    def __init__(self, obs_dim: int, action_dim: int = 2, hidden: int = 256, lr: float = 1e-4) -> None:
+    def __init__(self, obs_dim: int, action_dim: int = ACTION_DIM, hidden: int = 256, lr: float = 1e-4) -> None:
         def mlp(i: int, o: int) -> nn.Sequential:
             return nn.Sequential(nn.Linear(i, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, o))
 

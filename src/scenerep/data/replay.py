@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from scenerep.envs.action import ACTION_DIM
 from scenerep.files import atomic_write as _atomic_write
 from scenerep.scene.spaces import StateConfig, observation_space
 
@@ -85,7 +86,7 @@ class ReplayBuffer:
         obs_space: gym.spaces.Dict | StateConfig,
         capacity: int = 20_000,
         future_horizon: int = 3,
-        action_dim: int = 2,
+        action_dim: int = ACTION_DIM,
         device: str | torch.device = "cpu",
         seed: int | None = None,
     ) -> None:

@@ -26,6 +26,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
+from scenerep.envs.action import ACTION_DIM
 from scenerep.models.mst import MultiStageTransformer, motion_features, motion_scale, route_features
 from scenerep.scene.spaces import CANDIDATE_ROUTES, MOTION_HISTORY, MOTION_MASK, ROUTE_MASK, StateConfig
 
@@ -66,7 +67,7 @@ class DecisionTransformer(nn.Module):
         self,
         state_cfg: StateConfig,
         *,
-        action_dim: int = 2,
+        action_dim: int = ACTION_DIM,
         embed_dim: int = 128,
         layers: int = 3,
         heads: int = 1,

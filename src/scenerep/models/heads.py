@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from scenerep.envs.action import ACTION_DIM
+
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -34,7 +36,7 @@ class EnsembleLinear(nn.Module):
 class DoubleQHead(nn.Module):
     """Q_theta1, Q_theta2 (h, a): returns q_2B1 (member i is Q_theta_{i+1})."""
 
-    def __init__(self, latent_dim: int, action_dim: int = 2, hidden: tuple[int, ...] = (128, 32)) -> None:
+    def __init__(self, latent_dim: int, action_dim: int = ACTION_DIM, hidden: tuple[int, ...] = (128, 32)) -> None:
         super().__init__()
         self.action_embedding = EnsembleLinear(2, action_dim, latent_dim)
         dims = (2 * latent_dim, *hidden)
@@ -55,7 +57,7 @@ class GaussianActor(nn.Module):
     def __init__(
         self,
         latent_dim: int,
-        action_dim: int = 2,
+        action_dim: int = ACTION_DIM,
         hidden: tuple[int, ...] = (128, 32),
         log_std_min: float = -20.0,
         log_std_max: float = 2.0,

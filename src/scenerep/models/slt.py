@@ -37,6 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from scenerep.envs.action import ACTION_DIM
+
 
 class TransitionModel(nn.Module):
     """Causal Transformer decoder over tokens [h_{t+i}, embed(a_{t+i})] -> h'_{t+i+1}."""
@@ -92,7 +94,7 @@ class SequentialLatentTransformer(nn.Module):
     def __init__(
         self,
         latent_dim: int,
-        action_dim: int = 2,
+        action_dim: int = ACTION_DIM,
         horizon: int = 3,
         heads: int = 2,
         projector_hidden: int = 128,
