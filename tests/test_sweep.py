@@ -60,6 +60,7 @@ def test_the_paper_grids():
     assert all(t.train["steps"] == 100_000 for t in table2.trials if t.learned)
     tg = load_sweep(EXPERIMENTS / "tg_sweep.toml")
     assert sorted({t.settings["slt_horizon"] for t in tg.trials}) == [0, 3, 5, 10, 20]
+    assert [t.id for t in select(table2.trials, ["agent=rdm", "scenario=left_turn"])] == ["rdm_left_turn"]
     ppo = select(table2.trials, ["agent=ppo", "scenario=left_turn", "seed=0"])
     assert len(ppo) == 1 and "init_alpha" not in ppo[0].settings  # a SAC setting is not given to PPO
 

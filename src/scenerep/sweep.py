@@ -163,9 +163,11 @@ def load_sweep(path: str | Path) -> Sweep:
     trials = []
     for agent in agents:
         for scenario in scenarios:
-            for seed in seeds:
+            # A rule-based driver has no training seed: one evaluation per scenario.
+            for seed in seeds if agent in LEARNED else seeds[:1]:
                 for variant, overrides in variants:
-                    trial_id = f"{agent}_{scenario}_s{seed}" + (f"_{variant}" if variant else "")
+                    trial_id = (f"{agent}_{scenario}" + (f"_s{seed}" if agent in LEARNED else "")
+                                + (f"_{variant}" if variant else ""))
                     own: dict[str, Any] = {}
                     if agent in LEARNED:
                         fields_ = {f.name for f in dataclasses.fields(config_class(agent))}
@@ -283,7 +285,8 @@ def run_trial(root: Path, trial: Trial, device: str | None = None, progress: boo
 # ---------------------------------------------------------------------- planning
 def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[float, dict[str, float]]:
     """CPU-hours still to train, from each agent's steps/s: measured in this sweep's own
-    trials (median of their progress.csv `steps_per_s`), else the spec's [estimate]."""
+    trials (median of the later half of their progress.csv `steps_per_s`), else the
+    spec's [estimate]."""
     import csv
     import statistics
 
@@ -293,7 +296,8 @@ def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[f
         if p.exists():
             with open(p, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if r.get("steps_per_s")]
-            measured.setdefault(t.agent, []).extend(float(r["steps_per_s"]) for r in rows[1:])
+            # the later half of a run's rows: past its warm-up, which runs at the simulator's speed
+            measured.setdefault(t.agent, []).extend(float(r["steps_per_s"]) for r in rows[len(rows) // 2:])
     rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in measured.items() if v}}
     hours = 0.0
     for t in trials:
