@@ -20,30 +20,7 @@ from scenerep.sweep import load_sweep, plan, select, trial_dir
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
 
-SMALL = """
-name = "kill"
-[grid]
-agents = ["mst"]
-scenarios = ["overtake"]
-seeds = [0, 1]
-[train]
-steps = 400
-frame_skip = 3
-log_every = 50
-checkpoint_every = 1
-overlap = false
-[settings]
-warmup_steps = 60
-batch_size = 8
-buffer_size = 600
-width = 16
-heads = 2
-critic_hidden = [16]
-actor_hidden = [16]
-[evaluate]
-checkpoints = ["last"]
-episodes = 2
-"""
+SMOKE = EXPERIMENTS / "smoke.toml"
 
 
 @pytest.mark.parametrize("spec", sorted(EXPERIMENTS.glob("*.toml")), ids=lambda p: p.name)
@@ -85,11 +62,11 @@ def test_bad_specs_fail_before_anything_runs(tmp_path, text, match):
 
 def test_dry_run_lists_trials_and_hours(tmp_path):
     spec = tmp_path / "s.toml"
-    spec.write_text(SMALL + "[estimate]\nsteps_per_s = { mst = 40 }\n")
+    spec.write_text(SMOKE.read_text().replace("mst = 60", "mst = 0.1"))
     sweep = load_sweep(spec)
     text = plan(tmp_path / "out", sweep, sweep.trials)
     assert "mst_overtake_s0" in text and "mst_overtake_s1" in text and "new" in text
-    assert f"{2 * 400 / 40 / 3600:.1f} CPU-hours" in text
+    assert f"{2 * 300 / 0.1 / 3600:.1f} CPU-hours" in text
     with pytest.raises(ValueError, match="--only"):
         select(sweep.trials, ["colour=red"])
 
@@ -110,8 +87,7 @@ def _rows(run: Path) -> list[dict]:
 
 def test_killed_sweep_resumes_unfinished_trials_and_skips_finished(tmp_path):
     pytest.importorskip("ray")
-    spec = tmp_path / "kill.toml"
-    spec.write_text(SMALL)
+    spec = SMOKE
     out = tmp_path / "sweep"
     sweep = load_sweep(spec)
     first, second = (trial_dir(out, t) for t in sweep.trials)
@@ -153,5 +129,5 @@ def test_killed_sweep_resumes_unfinished_trials_and_skips_finished(tmp_path):
     record = json.loads((cut / "DONE").read_text())
     assert record["resumed_from_step"] > 0  # continued from its checkpoint, not from scratch
     steps = [int(r["step"]) for r in _rows(cut / "run")]
-    assert steps == list(range(50, 401, 50))  # every row once: nothing repeated or lost
-    assert (cut / "eval_test_last" / "eval.json").exists()
+    assert steps == list(range(50, 301, 50))  # every row once: nothing repeated or lost
+    assert (cut / "eval_test_best" / "eval.json").exists() and (cut / "eval_test_last" / "eval.json").exists()
