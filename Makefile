@@ -14,11 +14,12 @@ $(PY):
 
 # torch is pinned and installed first: an unpinned torch would pull a multi-GB CUDA build.
 # The extras the tests cover are installed too: SMARTS (SUMO from the eclipse-sumo wheel, with
-# the versions frozen in constraints-smarts.txt), Ray Tune (sweeps) and rliable (reports);
+# the versions frozen in constraints-smarts.txt), Ray Tune (sweeps), rliable (reports) and
+# Stable-Baselines3 (bench train);
 # then a check says which system libraries (apt-get) the headless sumo binary still lacks, if any.
 $(STAMP): $(PY) pyproject.toml constraints-smarts.txt
 	$(PIP) install --quiet torch==2.13.0
-	$(PIP) install --quiet -c constraints-smarts.txt -e '.[test,smarts,ray,report]'
+	$(PIP) install --quiet -c constraints-smarts.txt -e '.[test,smarts,ray,report,bench]'
 	-$(PY) -m scenerep.backends.smarts.runtime
 	touch $(STAMP)
 

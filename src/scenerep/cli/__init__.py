@@ -25,7 +25,7 @@ from scenerep.cli.options import (
 from scenerep.cli.report import add_parser as add_report_parser
 from scenerep.cli.sweep import add_parser as add_sweep_parser
 from scenerep.config import Range
-from scenerep.registry import check_agent, make_trainer
+from scenerep.registry import LEARNED, check_agent, make_trainer
 from scenerep.scenarios.catalog import SCENARIOS, SPLITS, get_scenario
 from scenerep.training.checkpoint import CheckpointError
 from scenerep.training.config import DEVICES, TrainConfig
@@ -93,7 +93,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "env":
         from scenerep.bench.env import bench_env
 
-        result = bench_env(args.scenario, args.backend, args.steps, args.flow_scale, args.frame_skip)
+        result = bench_env(args.scenario, args.backend, args.steps or 300, args.flow_scale, args.frame_skip or 1)
+    elif args.what == "train":
+        from scenerep.bench.train import bench_train
+
+        scenarios = args.scenario or ["left_turn"]
+        if len(scenarios) > 1:
+            raise ValueError("bench train times one --scenario")
+        result = bench_train(args.agent or ["scenerep", "mst"], scenarios[0], steps=args.steps or 1000,
+                             warmup=args.warmup_steps, frame_skip=args.frame_skip or 3, batch_size=args.batch_size,
+                             threads=args.threads, device=args.device, sb3=not args.no_sb3)
     else:
         from scenerep.bench.baselines import bench_baselines
         from scenerep.bench.learner import bench_learner
@@ -261,15 +270,27 @@ def build_parser() -> argparse.ArgumentParser:
     tb.set_defaults(func=cmd_table)
 
     b = sub.add_parser("bench", help="speed benchmarks (print ratios measured in one run)")
-    b.add_argument("what", choices=("env", "learner"))
+    b.add_argument("what", choices=("env", "learner", "train"),
+                   help="env: env steps/s vs bare simulation; learner: ms per update vs an MLP SAC; train: "
+                        "end-to-end training steps/s of --agent vs Stable-Baselines3 SAC and the env alone")
     b.add_argument("--scenario", type=_scenario, action="append",
-                   help="scenario(s) for `bench env` (default: the paper's five)")
+                   help="scenario(s) for `bench env` (default: the paper's five), the scenario of `bench train` "
+                        "(default: left_turn)")
     b.add_argument("--backend", default="highway", choices=BACKENDS)
-    b.add_argument("--steps", type=positive_int, default=300, help="steps per scenario for `bench env`")
+    b.add_argument("--steps", type=positive_int, default=None,
+                   help="steps per scenario for `bench env` (default 300); timed steps after warm-up for "
+                        "`bench train` (default 1000)")
     b.add_argument("--flow-scale", type=positive_float, default=1.0,
                    help="`bench env`: multiply the traffic flows (more vehicles on the road)")
-    b.add_argument("--frame-skip", type=positive_int, default=1,
-                   help="`bench env`: simulation steps per env step (the training runs use 3)")
+    b.add_argument("--frame-skip", type=positive_int, default=None,
+                   help="simulation steps per env step (default: `bench env` 1, `bench train` 3 as the runs use)")
+    b.add_argument("--agent", action="append", default=None, choices=[a for a in LEARNED if a != "dt"],
+                   help="`bench train`: agent(s) to time (repeatable; default: scenerep and mst)")
+    b.add_argument("--warmup-steps", type=nonnegative_int, default=500,
+                   help="`bench train`: random-action steps before the timed steps (default 500)")
+    b.add_argument("--batch-size", type=positive_int, default=32, help="`bench train`: batch size of every learner")
+    b.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="`bench train`: the learners' device")
+    b.add_argument("--no-sb3", action="store_true", help="`bench train`: skip Stable-Baselines3 (not installed)")
     b.add_argument("--threads", type=nonnegative_int, default=1,
                    help="torch threads for `bench learner` (1, as the trainer uses by default; 0: torch's)")
     b.add_argument("--scenerep-only", action="store_true",
