@@ -161,7 +161,9 @@ def test_save_load_roundtrip(tmp_path):
     loaded = ReplayBuffer.load(tmp_path / "rb")
     a, b = buf.sample(16), loaded.sample(16)
     for x, y in zip(a, b):
-        if isinstance(x, dict):
+        if x is None:
+            assert y is None
+        elif isinstance(x, dict):
             assert all(torch.equal(x[k], y[k]) for k in x)
         else:
             assert torch.equal(x, y)
@@ -196,3 +198,41 @@ def test_save_load_roundtrip_with_raster_frames(tmp_path):
     loaded = ReplayBuffer.load(tmp_path / "rb")
     assert loaded.obs[BEV].dtype == np.uint8
     assert torch.equal(buf.sample(4).obs[BEV], loaded.sample(4).obs[BEV])
+
+
+def test_nstep_targets_sum_rewards_within_the_episode_and_never_cross_its_end():
+    """Hand-computed n-step fields: R = sum_{k<m} gamma^k r_{t+k}, s_{t+m}, done and the
+    bootstrap discount gamma^m (or gamma), with m cut at the episode's end."""
+    gamma = 0.9
+    buf = ReplayBuffer(CFG, capacity=40, future_horizon=0, seed=0)
+    add_episode(buf, 0, 5, terminated=True)  # rewards 0, 1, 2, 3, 4 (add_episode: r_t = t)
+    add_episode(buf, 1, 3, terminated=False)  # truncated at its end: bootstraps
+    rows = {(int(buf.episode[r]), int(buf.step[r])): r for r in np.flatnonzero(buf.sampleable())}
+    idx = np.array([rows[(0, 0)], rows[(0, 3)], rows[(0, 4)], rows[(1, 1)]])
+    b = buf.sample(4, idx, n_step=3, gamma=gamma)
+    expected_R = [0 + 0.9 * 1 + 0.81 * 2, 3 + 0.9 * 4, 4, 1 + 0.9 * 2]
+    np.testing.assert_allclose(b.nstep_reward.numpy(), expected_R, rtol=1e-6)
+    # s_{t+m}: episode 0 steps 3, 5 (terminal), 5; episode 1 step 3 (its final observation)
+    np.testing.assert_array_equal(marker(b.nstep_next_obs), [1000 * 0 + 3 + 1, 5 + 1, 5 + 1, 1000 + 3 + 1])
+    np.testing.assert_array_equal(b.nstep_done.numpy(), [0, 1, 1, 0])  # truncation bootstraps
+    np.testing.assert_allclose(b.nstep_discount.numpy(), [0.9 ** 3, 0.9 ** 2, 0.9, 0.9 ** 2], rtol=1e-6)
+    authors = buf.sample(4, idx, n_step=3, gamma=gamma, bootstrap="gamma")
+    np.testing.assert_allclose(authors.nstep_discount.numpy(), [0.9] * 4, rtol=1e-6)
+    torch.testing.assert_close(authors.nstep_reward, b.nstep_reward)
+    one = buf.sample(4, idx)
+    assert one.nstep_reward is None and one.nstep_next_obs is None
+    with pytest.raises(ValueError, match="bootstrap"):
+        buf.sample(4, idx, n_step=3, bootstrap="gamma_squared")
+
+
+def test_nstep_targets_stop_at_overwritten_rows():
+    """A window reaching rows the ring has overwritten (another episode now) stops there."""
+    buf = ReplayBuffer(CFG, capacity=8, future_horizon=0, seed=0)
+    add_episode(buf, 0, 6, terminated=True)  # rows 0..6
+    add_episode(buf, 1, 3, terminated=True)  # wraps: overwrites the oldest rows
+    for r in np.flatnonzero(buf.sampleable()):
+        b = buf.sample(1, np.array([r]), n_step=4, gamma=0.5)
+        ep, st = int(buf.episode[r]), int(buf.step[r])
+        m = round(np.log(b.nstep_discount.item()) / np.log(0.5))
+        nxt = int(marker(b.nstep_next_obs)[0]) - 1
+        assert nxt == 1000 * ep + st + m  # s_{t+m} of the same episode

@@ -326,3 +326,56 @@ def test_momentum_projector_follows_polyak_and_saves(batches, tmp_path):
 def test_unknown_slt_target_names_the_valid_ones():
     with pytest.raises(ValueError, match="unknown slt_target 'ema'; valid: online, momentum"):
         SACConfig(slt_target="ema")
+
+
+def test_the_authors_slt_setting_rotates_nothing_and_targets_move_only_by_polyak():
+    """`scenerep-authors`: momentum targets (target encoder, momentum projector), T_G = 10,
+    neither view rotated; the target networks never take a gradient."""
+    from scenerep.registry import default_config
+
+    small = ("width", "heads", "type_embedding_dim", "critic_hidden", "actor_hidden", "slt_projector_hidden",
+             "batch_size")
+    cfg = default_config("scenerep-authors", **{k: getattr(AGENT_CFG, k) for k in small})
+    assert (cfg.slt_target, cfg.slt_horizon, cfg.augment, cfg.slt_target_augment) == ("momentum", 10, False, False)
+    buf = ReplayBuffer(CFG, capacity=400, future_horizon=10, seed=0)
+    fill_replay(buf, np.random.default_rng(1), 300, mean_episode_length=20, state_cfg=CFG)
+    batch = buf.sample(8)
+    ag = build_agent("scenerep-authors", observation_space(CFG), cfg, seed=0)
+    view1, view2, s_nstep = ag._views(batch)
+    for k, v in batch.future_obs.items():
+        assert torch.equal(view1[k], v[:, :11]) and torch.equal(view2[k], v[:, 1:11])
+    assert s_nstep is None
+    losses = ag.compute_losses(batch)
+    for module in (ag.target_encoder, ag.target_projector, ag.target_critic):
+        assert all(not p.requires_grad for p in module.parameters())
+        assert not any(p.grad is not None for p in module.parameters())
+    before = snapshot(ag.target_projector), snapshot(ag.target_encoder)
+    projector = {n: p.detach().clone() for n, p in ag.target_projector.named_parameters()}
+    ag.update(batch)
+    # the momentum copies moved by Polyak only: (1 - tau) old + tau online, exactly
+    for n, p in ag.target_projector.named_parameters():
+        online = dict(ag.slt.projector.named_parameters())[n]
+        assert not torch.equal(p, projector[n])
+        torch.testing.assert_close(p, (1 - cfg.tau) * projector[n] + cfg.tau * online.detach(), rtol=0, atol=1e-6)
+    assert moved(before[1], ag.target_encoder) and losses.slt is not None
+
+
+def test_nstep_targets_reach_the_critic_and_one_step_is_unchanged(batches):
+    """`n_step` 3: the TD target uses the batch's n-step fields (a different loss from the
+    one-step target on the same transitions); without them the update is Algorithm 1's."""
+    buf = ReplayBuffer(CFG, capacity=300, future_horizon=AGENT_CFG.slt_horizon, seed=0)
+    fill_replay(buf, np.random.default_rng(0), 200, mean_episode_length=15, state_cfg=CFG)
+    idx = np.flatnonzero(buf.sampleable())[:8]
+    one, three = buf.sample(8, idx), buf.sample(8, idx, n_step=3, gamma=AGENT_CFG.gamma)
+    a1, a3 = agent(n_step=3), agent(n_step=3)
+    l1, l3 = a1.compute_losses(one).critic, a3.compute_losses(three).critic
+    assert torch.isfinite(l3) and not torch.equal(l1, l3)
+    ref = agent()  # n_step 1 (default) on the one-step batch: the same loss as the n_step-3 agent gets there
+    torch.testing.assert_close(ref.compute_losses(one).critic, l1, rtol=0, atol=0)
+    assert agent("mst", n_step=3).update(three)["loss_critic"] > 0
+    from scenerep.envs.scenario_env import env_observation_space
+    from scenerep.registry import default_config
+    from scenerep.scene.raster import RasterConfig
+
+    with pytest.raises(ValueError, match="n-step"):
+        build_agent("drq", env_observation_space(CFG, RasterConfig()), default_config("drq", n_step=3))

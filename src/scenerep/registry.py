@@ -31,11 +31,13 @@ from scenerep.training.learners import Learner, OffPolicyLearner, OnPolicyLearne
 from scenerep.training.run_folder import RunLock, check_run_folder
 from scenerep.training.trainer import Trainer
 
-#: Paper variants (Table V ablations) and the SAC baselines: which parts an agent has.
+#: Paper variants (Table V ablations), the authors' trained SLT setting and the SAC
+#: baselines: which parts an agent has.
 #: `encoder`: "mst" (Section III-B), "lstm" (baseline 2, `models.recurrent`) or "cnn"
 #: (DrQ, baseline 1, on raster frames; `models.cnn`, random-shift augmentation).
 PRESETS: dict[str, dict[str, Any]] = {
     "scenerep": dict(encoder="mst", use_slt=True, use_routes=True, use_ego_routes=True),
+    "scenerep-authors": dict(encoder="mst", use_slt=True, use_routes=True, use_ego_routes=True),
     "mst": dict(encoder="mst", use_slt=False, use_routes=True, use_ego_routes=True),
     "mst-no-ego-routes": dict(encoder="mst", use_slt=False, use_routes=True, use_ego_routes=False),
     "mst-no-routes": dict(encoder="mst", use_slt=False, use_routes=False, use_ego_routes=False),
@@ -49,6 +51,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
     "sac-lstm": dict(augment=False),  # plain SAC: upsilon is part of the Scene-Rep method
     "drq": dict(augment=False, batch_size=128, tau=0.01, init_alpha=0.1, lr=1e-4),
+    # The SLT as the authors' vector-state script trained it (smarts/train_sac_map.py at
+    # dba3714: random_aug False, future_steps 10): targets from the critic's Polyak target
+    # encoder and a momentum projector, T_G = 10, no rotation of any view.
+    "scenerep-authors": dict(slt_target="momentum", slt_horizon=10, augment=False, slt_target_augment=False),
 }
 
 RULE_BASED = {"rdm": RDM, "careful": CAREFUL}
@@ -63,7 +69,7 @@ AGENTS = (*RULE_BASED, *LEARNED)
 #: Agents that observe bird's-eye raster frames: their env renders them (`raster`).
 IMAGE_AGENTS = ("drq", "ppo")
 #: Settings dataclass -> the agents it configures (for option help).
-CONFIG_CLASSES: dict[type, str] = {SACConfig: "SAC family: scenerep, mst*, slt-no-routes, sac-lstm, drq",
+CONFIG_CLASSES: dict[type, str] = {SACConfig: "SAC family: scenerep*, mst*, slt-no-routes, sac-lstm, drq",
                                    PPOConfig: "ppo", DTConfig: "dt"}
 
 
@@ -126,6 +132,8 @@ def build_agent(name: str, obs_space: gym.spaces.Dict, config=None, device: str 
         config = default_config(name)
     if name in PRESETS:
         config = replace(config)  # the agent keeps its own copy
+        if PRESETS[name]["encoder"] == "cnn" and config.n_step > 1:
+            raise ValueError(f"agent {name!r} has no n-step targets: n_step must be 1, got {config.n_step}")
         with seeded_init(seed):
             encoder = build_encoder(name, obs_space, config)
             cls = DrQAgent if PRESETS[name]["encoder"] == "cnn" else SACAgent

@@ -26,6 +26,8 @@ class DrQAgent(SACAgent):
     def compute_losses(self, batch: ReplayBatch) -> UpdateLosses:
         """All losses of one update at the current parameters (no SLT)."""
         cfg = self.config
+        if batch.nstep_reward is not None:
+            raise ValueError("drq has no n-step targets (n_step 1); they are for the vector-state SAC agents")
         K = cfg.drq_views
         alpha = self.log_alpha.exp().detach()
         B = batch.action.shape[0]

@@ -46,6 +46,8 @@ from scenerep.scene.spaces import OBS_KEYS
 
 SLT_TARGETS = ("online", "momentum")
 """Sources of the SLT's targets (`SACConfig.slt_target`)."""
+N_STEP_BOOTSTRAPS = ("gamma_n", "gamma")
+"""Discounts of an N-step target's bootstrap (`SACConfig.n_step_bootstrap`)."""
 
 
 @dataclass
@@ -97,19 +99,31 @@ class SACConfig(DictConfig):
     """BatchNorm after both layers of Theta (SimSiam's projector; not in the paper): removes
     the direction all targets share, so the cosine loss is not near -1 by default."""
     slt_target: str = "online"
-    """Where the SLT targets z come from: `online` (the paper and the authors' code: the
-    online encoder and projector on view 2, gradient stopped) or `momentum` (SPR / BYOL:
-    the Polyak-averaged target encoder and an averaged copy of the projector), a standard
-    guard against targets that collapse onto one direction."""
+    """Where the SLT targets z come from: `online` (as the paper describes it: the online
+    encoder and projector on view 2, gradient stopped) or `momentum` (what the authors'
+    vector-state script trained, and SPR / BYOL's guard against targets that collapse onto
+    one direction: the Polyak-averaged target encoder and an averaged copy of the
+    projector). The preset `scenerep-authors` is their whole trained setting."""
     slt_lr_scale: float = 1.0
     """The SLT optimiser's learning rate as a multiple of `lr` (1: the paper's one rate for
     all). Its Adam steps move the shared encoder as far as the critic's do, whatever the
     loss's size; a smaller scale weakens the auxiliary task's pull on the encoder."""
     augment: bool = True
     """Apply upsilon to the critic's states too (Algorithm 1 augments s_t..s_{t+T_f} first)."""
+    slt_target_augment: bool = True
+    """Rotate the SLT's target view 2 (ours and the paper's Algorithm 1). The authors'
+    trained vector-state script has no rotation at all (`random_aug` False): with
+    `--no-augment --no-slt-target-augment` neither view is rotated."""
     augment_max_angle: float = math.pi / 2
     """Random rotation upsilon about the ego is uniform in [-this, +this] radians."""
     # --- replay and schedule (Table II) ---
+    n_step: int = 1
+    """N-step returns: the TD target sums N rewards within the episode and bootstraps from
+    s_{t+N} (1: Algorithm 1's one-step target; the authors' vector-state script used 4)."""
+    n_step_bootstrap: str = "gamma_n"
+    """How an N-step target discounts its bootstrap: `gamma_n` (gamma^m after m rewards,
+    the standard) or `gamma` (gamma whatever m: what the authors' tf2rl SAC does with
+    cpprb's N-step buffer)."""
     batch_size: int = 32
     """Minibatch size N_B of every update."""
     buffer_size: int = 20_000
@@ -132,7 +146,7 @@ class SACConfig(DictConfig):
     LIMITS: ClassVar[dict[str, Range]] = {
         **dict.fromkeys(("width", "heads", "type_embedding_dim", "critic_hidden", "actor_hidden",
                          "slt_projector_hidden", "batch_size", "buffer_size", "lstm_hidden", "drq_views",
-                         "cnn_channels"), ONE_OR_MORE),
+                         "cnn_channels", "n_step"), ONE_OR_MORE),
         **dict.fromkeys(("pos_scale", "speed_scale", "lr", "init_alpha", "grad_clip", "slt_lr_scale"), POSITIVE),
         **dict.fromkeys(("slt_horizon", "warmup_steps", "image_pad"), ZERO_OR_MORE),
         "gamma": FRACTION,
@@ -141,7 +155,7 @@ class SACConfig(DictConfig):
         "log_std_min": Range(), "log_std_max": Range(), "target_entropy": Range(),
     }
     """Valid range of each number field (checked on construction, and by the CLI's options)."""
-    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"slt_target": SLT_TARGETS}
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"slt_target": SLT_TARGETS, "n_step_bootstrap": N_STEP_BOOTSTRAPS}
 
     def __post_init__(self) -> None:
         self.critic_hidden = tuple(self.critic_hidden)
@@ -299,8 +313,10 @@ class SACAgent:
         return a if batched else a[0]
 
     # ------------------------------------------------------------------ learning
-    def _views(self, batch: ReplayBatch) -> tuple[dict[str, Tensor], dict[str, Tensor] | None]:
-        """Augmented view 1 of s_t..s_{t+max(T_f,1)} and view 2 of s_{t+1..t+T_f}."""
+    def _views(self, batch: ReplayBatch) -> tuple[dict[str, Tensor], dict[str, Tensor] | None,
+                                                 dict[str, Tensor] | None]:
+        """Augmented view 1 of s_t..s_{t+max(T_f,1)}, view 2 of s_{t+1..t+T_f} and, for
+        n-step targets, s_{t+m} rotated as view 1 (the same angle per sample as s_t)."""
         cfg = self.config
         if self.slt is not None:
             have = batch.future_mask.shape[1] - 1
@@ -309,14 +325,21 @@ class SACAgent:
             window = {k: v[:, : cfg.slt_horizon + 1] for k, v in batch.future_obs.items()}
         else:
             window = {k: torch.stack((batch.obs[k], batch.next_obs[k]), 1) for k in OBS_KEYS}
-        view1 = window
+        view1, s_nstep = window, None
+        if batch.nstep_next_obs is not None:  # one more slot, split off after the rotation
+            view1 = {k: torch.cat((v, batch.nstep_next_obs[k][:, None]), 1) for k, v in window.items()}
         if cfg.augment:
-            view1, _ = random_rotation(window, cfg.augment_max_angle, generator=self.generator)
+            view1, _ = random_rotation(view1, cfg.augment_max_angle, generator=self.generator)
+        if batch.nstep_next_obs is not None:
+            s_nstep = {k: v[:, -1] for k, v in view1.items()}
+            view1 = {k: v[:, :-1] for k, v in view1.items()}
         view2 = None
         if self.slt is not None:
             future = {k: v[:, 1:] for k, v in window.items()}
-            view2, _ = random_rotation(future, cfg.augment_max_angle, generator=self.generator)
-        return view1, view2
+            view2 = future
+            if cfg.slt_target_augment:
+                view2, _ = random_rotation(future, cfg.augment_max_angle, generator=self.generator)
+        return view1, view2, s_nstep
 
     # ---- the named losses (also DrQ's: `agents.drq`) ---------------------------------
     def soft_target_value(self, h_next: Tensor, h_bar_next: Tensor, alpha: Tensor) -> Tensor:
@@ -327,7 +350,11 @@ class SACAgent:
         return q_bar_next - alpha * logp_next
 
     def td_target(self, batch: ReplayBatch, soft_value_B1: Tensor) -> Tensor:
-        """y = r + gamma (1 - done) V_soft(s_{t+1}): [B, 1]."""
+        """y = r + gamma (1 - done) V_soft(s_{t+1}): [B, 1]; with n-step fields,
+        y = sum_{k<m} gamma^k r_{t+k} + discount (1 - done_{t+m}) V_soft(s_{t+m})."""
+        if batch.nstep_reward is not None:
+            return (batch.nstep_reward[:, None]
+                    + batch.nstep_discount[:, None] * (1.0 - batch.nstep_done[:, None]) * soft_value_B1)
         return batch.reward[:, None] + self.config.gamma * (1.0 - batch.done[:, None]) * soft_value_B1
 
     @staticmethod
@@ -356,9 +383,9 @@ class SACAgent:
         cfg = self.config
         Tf = cfg.slt_horizon if self.slt is not None else 0
         alpha = self.log_alpha.exp().detach()
-        view1, view2 = self._views(batch)
+        view1, view2, s_nstep = self._views(batch)
         s_t = {k: v[:, 0] for k, v in view1.items()}
-        s_next = {k: v[:, 1] for k, v in view1.items()}
+        s_next = {k: v[:, 1] for k, v in view1.items()} if s_nstep is None else s_nstep  # the bootstrap state
 
         with self._autocast():
             # ---- encode each state once ------------------------------------------------
@@ -367,7 +394,7 @@ class SACAgent:
             if Tf >= 2:
                 h_mid = self.encoder({k: v[:, 1:Tf] for k, v in view1.items()})  # [B, Tf-1, D]
             with torch.no_grad():
-                h_next = h_mid[:, 0].detach() if h_mid is not None else self.encoder(s_next)
+                h_next = h_mid[:, 0].detach() if h_mid is not None and s_nstep is None else self.encoder(s_next)
                 h_bar_next = self.target_encoder(s_next)
                 target_encoder = self.target_encoder if self.target_projector is not None else self.encoder
                 h_prime = target_encoder(view2) if view2 is not None else None  # SLT targets [B, Tf, D]

@@ -63,6 +63,15 @@ class ReplayBatch(NamedTuple):
     """a_t..a_{t+T_f} [B, T_f+1, A]; zeros where no action was taken in the episode."""
     future_mask: Tensor
     """[B, T_f+1] bool: s_{t+k} belongs to the same episode (slots 0 and 1 always True)."""
+    nstep_reward: Tensor | None = None
+    """N-step targets only (`sample(n_step=N)`, N > 1): sum_{k<m} gamma^k r_{t+k} [B] over the
+    m <= N transitions of the same episode from t (m stops at the episode's end) ..."""
+    nstep_next_obs: dict[str, Tensor] | None = None
+    """... s_{t+m} [B, ...] ..."""
+    nstep_done: Tensor | None = None
+    """... [B] 1.0 where s_{t+m} is terminal (a truncation bootstraps) ..."""
+    nstep_discount: Tensor | None = None
+    """... and the bootstrap's discount [B]: gamma^m, or gamma (`bootstrap="gamma"`)."""
 
 
 def _unbounded_box(shape: tuple[int, ...], dtype: np.dtype) -> gym.spaces.Box:
@@ -248,8 +257,23 @@ class ReplayBuffer:
         )
         return rows_BW, valid_BW
 
-    def sample(self, batch_size: int, idx: np.ndarray | None = None) -> ReplayBatch:
-        """Uniform minibatch of complete transitions with their future windows."""
+    def nstep_rows(self, idx_B: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of the transitions t..t+n-1 that an n-step target uses [B, n] and which of
+        them it uses: consecutive transitions of t's episode, complete, up to and including
+        the first that ends the episode (a target never crosses into another episode)."""
+        offset_N = np.arange(n)
+        rows_BN = (idx_B[:, None] + offset_N) % self.capacity
+        same_BN = (self.sampleable()[rows_BN] & (self.episode[rows_BN] == self.episode[idx_B][:, None])
+                   & (self.step[rows_BN] == self.step[idx_B][:, None] + offset_N))
+        ended_BN = self.terminated[rows_BN] | self.truncated[rows_BN]
+        ended_before_BN = np.cumsum(ended_BN, axis=1) - ended_BN
+        used_BN = np.cumprod(same_BN & (ended_before_BN == 0), axis=1).astype(bool)
+        return rows_BN, used_BN
+
+    def sample(self, batch_size: int, idx: np.ndarray | None = None, *, n_step: int = 1, gamma: float = 0.99,
+               bootstrap: str = "gamma_n") -> ReplayBatch:
+        """Uniform minibatch of complete transitions with their future windows; with
+        `n_step` > 1 also the n-step return fields (`nstep_*`, see `ReplayBatch`)."""
         if idx is None:
             candidates = np.flatnonzero(self.sampleable())
             if len(candidates) == 0:
@@ -269,6 +293,20 @@ class ReplayBuffer:
             window[k] = w * valid_BW.reshape(*valid_BW.shape, *extra).astype(w.dtype)
         act_valid_BW = valid_BW & self.is_transition[rows_BW]
         future_action = self.action[rows_BW] * act_valid_BW[..., None]
+        nstep: dict[str, Any] = {}
+        if n_step > 1:
+            if bootstrap not in ("gamma_n", "gamma"):
+                raise ValueError(f"unknown n-step bootstrap {bootstrap!r}; valid: gamma_n, gamma")
+            rows_BN, used_BN = self.nstep_rows(idx, n_step)
+            m_B = used_BN.sum(1)  # >= 1: transition t itself is always used
+            ret_B = (self.reward[rows_BN].astype(np.float64) * used_BN * gamma ** np.arange(n_step)).sum(1)
+            last_B = rows_BN[np.arange(len(idx)), m_B - 1]
+            next_B = (last_B + 1) % self.capacity
+            discount_B = gamma ** m_B.astype(np.float64) if bootstrap == "gamma_n" else np.full(len(idx), gamma)
+            nstep = dict(nstep_reward=to_torch(ret_B.astype(np.float32)),
+                         nstep_next_obs={k: to_torch(self.obs[k][next_B]) for k in self.keys},
+                         nstep_done=to_torch(self.terminated[last_B].astype(np.float32)),
+                         nstep_discount=to_torch(discount_B.astype(np.float32)))
         return ReplayBatch(
             obs={k: to_torch(v[:, 0]) for k, v in window.items()},
             action=to_torch(self.action[idx]),
@@ -278,6 +316,7 @@ class ReplayBuffer:
             future_obs={k: to_torch(v[:, :Tf1]) for k, v in window.items()},
             future_action=to_torch(future_action[:, :Tf1].astype(np.float32)),
             future_mask=to_torch(valid_BW[:, :Tf1]),
+            **nstep,
         )
 
     # ------------------------------------------------------------------ save / load

@@ -86,7 +86,11 @@ class OffPolicyLearner:
         return step >= self.cfg.warmup_steps and len(self.buffer) >= self.cfg.batch_size
 
     def update(self, step: int) -> dict[str, float]:
-        return self.agent.update(self.buffer.sample(self.cfg.batch_size))
+        cfg = self.cfg
+        if cfg.n_step > 1:
+            return self.agent.update(self.buffer.sample(cfg.batch_size, n_step=cfg.n_step, gamma=cfg.gamma,
+                                                        bootstrap=cfg.n_step_bootstrap))
+        return self.agent.update(self.buffer.sample(cfg.batch_size))
 
     def store(self, obs, action, reward, next_obs, terminated, truncated) -> None:
         self.buffer.add(obs, action, reward, next_obs, terminated, truncated)
