@@ -21,7 +21,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("scenerep.agents",),
     ("scenerep.training",),
     ("scenerep.registry",),
-    ("scenerep.runs", "scenerep.collect", "scenerep.evaluation", "scenerep.demo", "scenerep.sweep"),
+    ("scenerep.runs", "scenerep.collect", "scenerep.evaluation", "scenerep.demo", "scenerep.sweep", "scenerep.sb3"),
     ("scenerep.analysis", "scenerep.bench"),
     ("scenerep.cli",),
 )

@@ -20,7 +20,7 @@ from scenerep.registry import build_agent, config_class
 from scenerep.scene.raster import RasterConfig
 from scenerep.scene.spaces import StateConfig
 from scenerep.training.checkpoint import load_checkpoint
-from scenerep.training.config import TrainConfig, resolve_device
+from scenerep.training.config import SB3_AGENT, TrainConfig, resolve_device
 from scenerep.training.run_folder import POLICY_FILE, last_checkpoint_dir
 
 
@@ -65,6 +65,8 @@ def read_run_config(run: Path, missing: str) -> tuple[dict[str, Any], TrainConfi
     if not isinstance(config, dict) or not isinstance(config.get("train"), dict):
         raise ValueError(f"{path}: not a run config (no \"train\" section)")
     train = TrainConfig.from_dict(config["train"], str(path), "train")
+    if train.agent == SB3_AGENT:  # Stable-Baselines3's SAC (`scenerep.sb3`, optional): it checks its own
+        return config, train, config.get("agent")  # `agent` section (`SB3Config`) when it loads the run
     try:
         cls = config_class(train.agent)
     except ValueError as exc:
@@ -96,6 +98,13 @@ def load_agent(run: Path, which: str = "best", device: str = "auto") -> tuple[An
     run = Path(run)
     config, train, agent_cfg = read_run_config(run, f"{run} is not a training run (no config.json)")
     _check_env(config.get("env"), run / "config.json")
+    if train.agent == SB3_AGENT:  # an SB3 run (`scenerep.sb3.train_sb3`): SB3 rebuilds its policy
+        try:
+            from scenerep.sb3 import load_sb3_agent
+        except ImportError as exc:  # the optional extra is missing: bad input, not a bug
+            raise ValueError(f"{run} is a Stable-Baselines3 run: pip install -e '.[bench]' ({exc})") from None
+        sb3_agent = load_sb3_agent(run, config, which, device)
+        return sb3_agent, sb3_agent.config
     dev = resolve_device(device)
     env = config["env"]
     raster = env.get("raster")
@@ -182,4 +191,6 @@ def saved_configs(run: Path) -> tuple[TrainConfig, Any]:
     """The `TrainConfig` and agent settings a run folder was started with (to resume it),
     checked as `read_run_config` does."""
     _, train, agent_cfg = read_run_config(run, f"--resume: {run} holds no run (no config.json)")
+    if train.agent == SB3_AGENT:  # SB3 saves no replay buffer or optimisers to resume from
+        raise ValueError(f"--resume: {run} is a Stable-Baselines3 run ({SB3_AGENT}), which cannot be resumed")
     return train, agent_cfg

@@ -16,6 +16,10 @@ from scenerep.scene.spaces import StateConfig
 
 DEVICES = ("auto", "cpu", "cuda")
 """Valid `TrainConfig.device` (and `--device`) values."""
+SB3_AGENT = "sb3-sac-mst"
+"""`TrainConfig.agent` of a run of Stable-Baselines3's SAC with the MST (`scenerep.sb3.train_sb3`,
+optional). `agent` has no CHOICES (the registry checks names), so it passes here; it is no agent
+of `scenerep.registry` (which never imports SB3): `scenerep.runs` hands such runs to `scenerep.sb3`."""
 
 
 @dataclass
@@ -24,7 +28,7 @@ class TrainConfig(DictConfig):
     Its agent name is checked by `scenerep.registry`, which knows the agents."""
 
     agent: str = "scenerep"
-    """Preset: scenerep, mst, mst-no-ego-routes, mst-no-routes, slt-no-routes."""
+    """Preset: scenerep, mst, mst-no-ego-routes, mst-no-routes, slt-no-routes (or `SB3_AGENT`)."""
     scenario: str = "left_turn"
     """Scenario name (train split)."""
     backend: str = "highway"
