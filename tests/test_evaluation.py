@@ -33,7 +33,7 @@ def test_rdm_evaluation_end_to_end(tmp_path, capsys):
     for r in rows:
         traj = list(csv.DictReader(open(out / r["trajectory"])))
         assert len(traj) == int(r["steps"]) and {"x", "y", "speed", "action_speed"} <= set(traj[0])
-    assert len(list((out / "videos").glob("episode_0000_*.gif"))) == 1
+    assert len([p for p in (out / "videos").glob("episode_0000_*") if p.suffix in (".gif", ".mp4")]) == 1
     capsys.readouterr()
     assert main(["table", str(out)]) == 0
     assert "| rdm | overtake | test | 2 |" in capsys.readouterr().out

@@ -1,6 +1,9 @@
 """Evaluation of any policy on a scenario split: eval.json, episodes.csv, trajectories, videos.
 
 Every agent meets the same episodes: episode i of a split always has the same seed.
+Videos are drawn by the one scene renderer (`scenerep.scene.render`) from the lane graph
+and vehicle states, never by a simulator's viewer; MP4 where `imageio-ffmpeg` is installed,
+GIF otherwise.
 """
 
 from __future__ import annotations
@@ -10,18 +13,22 @@ import json
 import math
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 import scenerep
+from scenerep.envs.action import LANE_LEFT, LANE_RIGHT, decode_action
 from scenerep.envs.episode import EpisodeResult, Policy, StepRecord, run_episode
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.files import git_commit
 from scenerep.registry import RULE_BASED_NEIGHBOURS, make_rule_based
 from scenerep.runs import flat_settings, load_run_policy, run_env_kwargs
 from scenerep.scene.outcome import outcome_rates
+from scenerep.scene.render import LegendItem, RenderConfig, SceneRenderer, routes_world
+from scenerep.scene.world import VehicleStates
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -35,21 +42,121 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+@dataclass
+class SceneFrame:
+    """What one video frame shows: a decision state with the action chosen in it, or the
+    episode's last state (no observation, no action) with its outcome."""
+
+    t: int
+    """Decision index (the last frame: the number of decisions)."""
+    vehicles: VehicleStates
+    """Every vehicle in that state, the ego at index 0 (world frame)."""
+    observed: np.ndarray
+    """Indices into `vehicles` of the observation's rows: the ego, then the neighbours."""
+    trail: np.ndarray
+    """The ego's positions so far, [P, 2]."""
+    info: dict[str, Any]
+    obs: dict[str, np.ndarray] | None = None
+    action: np.ndarray | None = None
+    outcome: str | None = None
+
+
+def action_text(action: np.ndarray) -> str:
+    """An action as people read it: `8.0 m/s, keep lane`."""
+    speed, lane = decode_action(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
+    return f"{speed:.1f} m/s, " + {LANE_LEFT: "change left", LANE_RIGHT: "change right"}.get(lane, "keep lane")
+
+
+class EpisodeVideo:
+    """`run_episode` observers that render a frame of every decision state (the state the
+    policy acted on, its routes and the action it chose) and of the last state (with the
+    outcome). Rendering reads the env's recorded vehicles only (`env.builder`): what the
+    agent observes and every random generator stay untouched.
+
+    `draw(renderer, frame)` makes the image of a `SceneFrame` (default: `scene_frame`,
+    the whole map); the renderer, with its static road layer, is built once per lane graph
+    (with `config` and extra `legend` entries)."""
+
+    def __init__(self, env: ScenarioEnv, title: str = "",
+                 draw: Callable[[SceneRenderer, SceneFrame], np.ndarray] | None = None,
+                 config: RenderConfig | None = None, legend: tuple[LegendItem, ...] = ()) -> None:
+        self.env = env
+        self.title = title
+        self.draw = draw or self.scene_frame
+        self.config = config or RenderConfig()
+        self.legend = legend
+        self.frames: list[np.ndarray] = []
+        self._renderer: SceneRenderer | None = None
+        self._state: tuple[VehicleStates, np.ndarray] | None = None
+        self._trail: list[np.ndarray] = []
+
+    @property
+    def renderer(self) -> SceneRenderer:
+        """The renderer of the env's current lane graph (built when the graph changes)."""
+        graph = self.env.backend.lane_graph
+        if self._renderer is None or self._renderer.graph is not graph:
+            self._renderer = SceneRenderer(graph, self.env.backend.mission, self.config, self.legend)
+        return self._renderer
+
+    def caption(self, frame: SceneFrame) -> list[str]:
+        """Two caption lines: title, scenario, split and episode; time, speed and action."""
+        info = frame.info
+        head = f"{self.title}  " if self.title else ""
+        line1 = f"{head}{info['scenario']} / {self.env.split} / episode {info['episode_index']}"
+        line2 = f"t {info['time_s']:.1f} s   step {frame.t}   speed {info['ego_speed']:.1f} m/s"
+        if frame.action is not None:
+            line2 += f"   action {action_text(frame.action)}"
+        return [line1, line2]
+
+    def scene_frame(self, renderer: SceneRenderer, frame: SceneFrame) -> np.ndarray:
+        """The default image: the whole map with the ego's candidate routes and trail."""
+        routes = routes_world(frame.obs, frame.info["ego_pose"]) if frame.obs is not None else []
+        return renderer.frame(frame.vehicles, routes, self.caption(frame), frame.outcome, frame.trail)
+
+    def _snapshot(self) -> None:
+        builder = self.env.builder
+        vehicles = builder.current_vehicles()
+        self._state = (vehicles, builder.observed_indices())
+        self._trail.append(np.asarray(vehicles.position_N2[0], dtype=np.float64).copy())
+
+    def on_reset(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> None:
+        """Start an episode: forget the last one's frames, keep the first state."""
+        self.frames = []
+        self._trail = []
+        self._snapshot()
+
+    def on_step(self, step: StepRecord) -> None:
+        """Render the state `step.obs` was observed in, with `step.action`; then keep the
+        next state, and render it too if the episode ended."""
+        if self._state is None:
+            raise RuntimeError("EpisodeVideo.on_step before on_reset: pass both to run_episode")
+        vehicles, observed = self._state
+        trail = np.array(self._trail)
+        self.frames.append(self.draw(self.renderer, SceneFrame(step.t, vehicles, observed, trail, step.info,
+                                                               step.obs, step.action)))
+        self._snapshot()
+        if step.terminated or step.truncated:
+            vehicles, observed = self._state
+            self.frames.append(self.draw(self.renderer, SceneFrame(
+                step.t + 1, vehicles, observed, np.array(self._trail), step.next_info,
+                outcome=step.next_info.get("outcome"))))
+
+
 def record_episode(env: ScenarioEnv, policy: Policy, index: int, traj_path: Path | None,
-                   frames: list | None = None) -> EpisodeResult:
+                   video: EpisodeVideo | None = None) -> EpisodeResult:
     """One evaluation episode of `policy`: its per-step trajectory log goes to `traj_path`,
-    and with `frames`, a rendered frame after the reset and after every step."""
+    and with `video`, a frame of every decision state and of the last state."""
     rows: list[tuple] = []
 
     def on_step(step: StepRecord) -> None:
         x, y, h = step.info["ego_pose"]
         rows.append((step.info["sim_steps"], x, y, h, step.info["ego_speed"],
                      float(step.action[0]), float(step.action[1])))
-        if frames is not None:
-            frames.append(env.render())
+        if video is not None:
+            video.on_step(step)
 
     result = run_episode(env, policy, index, on_step=on_step,
-                         on_reset=(lambda obs, info: frames.append(env.render())) if frames is not None else None)
+                         on_reset=video.on_reset if video is not None else None)
     if traj_path is not None:
         traj_path.parent.mkdir(parents=True, exist_ok=True)
         with open(traj_path, "w", newline="") as f:
@@ -146,9 +253,9 @@ def evaluate(
 
     np.random.seed(seed)
     torch.manual_seed(seed)
-    env = ScenarioEnv(scenario=scenario, split=split, backend=backend,
-                      render_mode="rgb_array" if render else None, **(env_kwargs or {}))
+    env = ScenarioEnv(scenario=scenario, split=split, backend=backend, **(env_kwargs or {}))
     policy = make_policy(env)
+    video = EpisodeVideo(env, agent_name) if render else None
     env_config = env.config()
     out = Path(out_dir) if out_dir is not None else None
     results: list[EpisodeResult] = []
@@ -158,12 +265,11 @@ def evaluate(
 
         iterator = tqdm(iterator, desc=f"{agent_name} {scenario}/{split}", unit="ep")
     for i in iterator:
-        frames = [] if i < render else None
         traj = out / "trajectories" / f"episode_{i:04d}.csv" if out is not None else None
-        res = record_episode(env, policy, i, traj, frames)
+        res = record_episode(env, policy, i, traj, video if i < render else None)
         results.append(res)
-        if frames and out is not None:
-            write_video(frames, out / "videos" / f"episode_{i:04d}_{res.outcome}.gif", fps=10)
+        if video is not None and i < render and out is not None:
+            write_video(video.frames, out / "videos" / f"episode_{i:04d}_{res.outcome}", video_fps(env))
     env.close()
     meta = {"scenario": scenario, "backend": backend, "agent": agent_name, "split": split, "seed": seed}
     summary = summarise(results, meta)
@@ -222,12 +328,60 @@ def evaluate_rule_based(agent: str, scenario: str = "left_turn", *, backend: str
                     progress, overwrite=overwrite)
 
 
-def write_video(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:
-    """Write frames as an animated GIF (every other frame, to keep it small)."""
-    import imageio.v2 as imageio
+def video_extension() -> str:
+    """".mp4" where `imageio-ffmpeg` is installed (small files, any length), else ".gif"."""
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        return ".gif"
+    return ".mp4"
 
+
+def video_fps(env: ScenarioEnv, speedup: float = 2.0) -> float:
+    """Frames per second that play an episode of one frame per decision at `speedup` x real time."""
+    return speedup / (env.frame_skip * env.backend.dt)
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: float = 10.0) -> Path:
+    """Write RGB frames [H, W, 3] as `path` + `video_extension()` (a suffix already on
+    `path` is replaced) and return that path. Every frame is kept at full size; frames
+    are padded to a multiple of 16 px (what video codecs work in)."""
+    if not frames:
+        raise ValueError(f"no frames to write to {path}")
+    path = Path(path)
+    path = path.with_name(path.name.removesuffix(path.suffix) if path.suffix in (".gif", ".mp4") else path.name)
+    path = path.with_name(path.name + video_extension())
     path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, [f[::2, ::2] for f in frames[::2]], duration=2.0 / fps, loop=0)
+    h = max(f.shape[0] for f in frames)
+    w = max(f.shape[1] for f in frames)
+    h, w = h + (-h % 16), w + (-w % 16)
+
+    def padded(f: np.ndarray) -> np.ndarray:
+        if f.shape[:2] == (h, w):
+            return f
+        out = np.empty((h, w, 3), np.uint8)
+        out[:] = f[0, 0]
+        out[: f.shape[0], : f.shape[1]] = f
+        return out
+
+    if path.suffix == ".mp4":
+        import imageio.v2 as imageio
+
+        with imageio.get_writer(path, format="FFMPEG", fps=fps, codec="libx264", quality=7,
+                                macro_block_size=16, ffmpeg_log_level="error",
+                                output_params=["-preset", "veryfast"]) as writer:
+            for f in frames:
+                writer.append_data(padded(f))
+    else:
+        from PIL import Image
+
+        # One palette for the whole GIF, from a few frames (the road dominates every frame):
+        # quantising each frame on its own is ~10x slower and makes the road's colours flicker.
+        sample = [padded(frames[i]) for i in np.linspace(0, len(frames) - 1, min(len(frames), 4)).astype(int)]
+        palette = Image.fromarray(np.concatenate(sample, 0)).quantize(255, Image.Quantize.MEDIANCUT)
+        images = [Image.fromarray(padded(f)).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000.0 / fps), loop=0)
+    return path
 
 
 def format_table(summary: dict[str, Any]) -> str:

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from scenerep.backends import BACKENDS
+from scenerep.cli.analyze import add_parser as add_analyze_parser
 from scenerep.cli.options import (
     add_traffic_arguments,
     add_train_arguments,
@@ -62,8 +63,12 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    import torch
+
     from scenerep.evaluation import evaluate_rule_based, evaluate_run, format_table
 
+    if args.threads > 0:  # one small forward pass per step: more threads only contend (measured)
+        torch.set_num_threads(args.threads)
     out = Path(args.out) if args.out else None
     common = dict(split=args.split, episodes=args.episodes, seed=args.seed, out_dir=out, render=args.render,
                   overwrite=args.overwrite)
@@ -247,7 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the agent's own randomness")
     e.add_argument("--frame-skip", type=positive_int, default=None,
                    help="simulation steps per decision (default: 1; a run's own, which it must match)")
-    e.add_argument("--render", type=nonnegative_int, default=0, metavar="N", help="write N episode videos (GIF)")
+    e.add_argument("--render", type=nonnegative_int, default=0, metavar="N", help="write N episode videos (MP4 where imageio-ffmpeg is installed, else GIF)")
     e.add_argument("--flow-scale", type=positive_float, default=None, help="multiply the scenario's traffic flows "
                    "(default: 1, or the run's)")
     add_traffic_arguments(e)
@@ -255,6 +260,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rule-based agents: observe this many nearest neighbours (default: rdm 5, "
                         "Table II; careful 12)")
     e.add_argument("--device", default="auto", choices=DEVICES)
+    e.add_argument("--threads", type=nonnegative_int, default=1,
+                   help="torch CPU threads (default 1: a policy's one-observation forward pass is fastest so on "
+                        "two cores, and an MST step took ~30x longer at torch's default on a busy machine; 0: "
+                        "torch's default)")
     e.add_argument("--out", help="folder for eval.json, episodes.csv, trajectories/, videos/ (one that holds "
                                  "an earlier evaluation needs --overwrite)")
     e.add_argument("--overwrite", action="store_true",
@@ -349,6 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
     add_sweep_parser(sub)
     add_report_parser(sub)
+    add_analyze_parser(sub)
     return p
 
 
