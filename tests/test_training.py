@@ -37,7 +37,7 @@ def test_every_preset_trains_and_writes_a_run(tmp_path, preset):
     rows = list(csv.DictReader(open(run / "progress.csv")))
     assert [int(r["step"]) for r in rows] == [40, 80, 120]
     assert np.isfinite(float(rows[-1]["loss_critic"]))  # updates really happened
-    has_slt = preset.startswith("slt") or preset == "scenerep"
+    has_slt = PRESETS[preset]["use_slt"]
     assert has_slt == np.isfinite(float(rows[-1]["loss_slt"]))
     assert float(rows[-1]["latent_std"]) > 0.0  # the collapse diagnostic is logged, and no collapse yet
     assert has_slt == (rows[-1]["slt_z_std"] not in ("", "nan"))  # target spread: only with an SLT
