@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from scenerep.cli.options import positive_int
 from scenerep.sweep import load_sweep, plan, run_sweep, select
 
 
@@ -15,7 +16,7 @@ def add_parser(sub) -> None:
     s.add_argument("--out", required=True, help="sweep folder: trials/<trial>/run, eval_*/, DONE")
     s.add_argument("--only", action="append", default=[], metavar="KEY=VALUE",
                    help="run only the trials with this id, agent, scenario, seed or variant (repeatable: all must hold)")
-    s.add_argument("--max-concurrent", type=int, default=None, metavar="N",
+    s.add_argument("--max-concurrent", type=positive_int, default=None, metavar="N",
                    help="at most N trials at once (default: as many as the CPUs allow, one CPU per trial unless "
                         "the spec's [resources] says otherwise)")
     s.add_argument("--address", default=None,
@@ -28,8 +29,6 @@ def add_parser(sub) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    if args.max_concurrent is not None and args.max_concurrent < 1:
-        raise ValueError(f"--max-concurrent must be >= 1, got {args.max_concurrent}")
     sweep = load_sweep(args.spec)
     trials = select(sweep.trials, args.only)
     if not trials:
