@@ -21,7 +21,13 @@ from scenerep.scene.raster import RasterConfig
 from scenerep.scene.spaces import StateConfig
 from scenerep.training.checkpoint import load_checkpoint
 from scenerep.training.config import SB3_AGENT, TrainConfig, resolve_device
-from scenerep.training.run_folder import POLICY_FILE, last_checkpoint_dir
+from scenerep.training.run_folder import (
+    POLICY_FILE,
+    checkpoint_record,
+    last_checkpoint_dir,
+    preference,
+    read_policy_file,
+)
 
 
 def read_json(path: Path) -> Any:
@@ -110,25 +116,18 @@ def load_agent(run: Path, which: str = "best", device: str = "auto") -> tuple[An
     raster = env.get("raster")
     obs_space = env_observation_space(StateConfig(**env["state"]), RasterConfig(**raster) if raster else None)
     agent = build_agent(train.agent, obs_space, agent_cfg, dev, seed=train.seed)
-    found = [w for w in ((which, "last") if which == "best" else (which,))
-             if (run / "checkpoints" / w / "agent.pt").exists()]
+    found = [w for w in preference(which) if (run / "checkpoints" / w / "agent.pt").exists()]
     if found:
         ck = load_checkpoint(run / "checkpoints" / found[0] / "agent.pt", map_location=dev)
         agent.load_state_dict(ck.state["agent"])
         used, counters = found[0], ck.meta["counters"]
     elif (run / POLICY_FILE).exists():
-        ck = load_checkpoint(run / POLICY_FILE, map_location=dev)
-        policies = ck.state["policies"]
-        options = [w for w in ((which, "last") if which == "best" else (which,)) if w in policies]
-        if not options:
-            raise ValueError(f"{run / POLICY_FILE} holds no '{which}' policy (it has: {', '.join(sorted(policies))})")
-        used, counters = options[0], ck.meta.get("checkpoints", {}).get(options[0], {})
-        agent.load_policy_state_dict(policies[used])
+        used, policy, counters = read_policy_file(run, which, dev)
+        agent.load_policy_state_dict(policy)
     else:
         raise ValueError(f"{run}: no '{which}' checkpoint (expected {run / 'checkpoints' / which / 'agent.pt'}) "
                          f"and no {POLICY_FILE}")
-    config["checkpoint"] = {"which": used, **{k: counters[k] for k in ("step", "episodes", "best_success")
-                                              if k in counters}}
+    config["checkpoint"] = checkpoint_record(used, counters)
     return agent, config
 
 

@@ -48,10 +48,17 @@ from scenerep.scene.spaces import (
     StateConfig,
     state_config_from_space,
 )
-from scenerep.training.checkpoint import load_checkpoint
 from scenerep.training.config import SB3_AGENT, TrainConfig, resolve_device
-from scenerep.training.run_folder import POLICY_FILE, ProgressLog, RunLock, write_config, write_policy_file
-from scenerep.training.trainer import EPISODES_PER_SEED, RATE_FIELDS, WINDOW
+from scenerep.training.run_folder import (
+    POLICY_FILE,
+    ProgressLog,
+    RunLock,
+    checkpoint_record,
+    read_policy_file,
+    write_config,
+    write_policy_file,
+)
+from scenerep.training.trainer import EPISODES_PER_SEED, RATE_FIELDS, WINDOW, new_best_success
 
 #: Scene encoders the extractor wraps: the MST (Section III-B) or the SAC baseline's LSTM.
 ENCODERS = ("mst", "lstm")
@@ -239,11 +246,10 @@ class RunFolderCallback(BaseCallback):
         self.episode_start = step
         if "episode" in info:  # SB3's Monitor
             self.log.scalar("episode/return", float(info["episode"]["r"]), step)
-        if self.policy_episodes >= WINDOW:
-            rate = outcome_rates(self.outcomes[-WINDOW:])["success_rate"]
-            if rate >= self.best_success and rate > 0:
-                self.best_success = rate
-                self.write_policy("best")
+        rate = new_best_success(self.outcomes, self.policy_episodes, self.best_success)
+        if rate is not None:
+            self.best_success = rate
+            self.write_policy("best")
         if self.episodes % self.cfg.checkpoint_every == 0:
             self.write_policy("last")
 
@@ -333,15 +339,9 @@ def load_sb3_agent(run: Path, config: dict[str, Any], which: str = "best", devic
     if not (run / POLICY_FILE).exists():
         raise ValueError(f"{run}: no {POLICY_FILE} (an SB3 run keeps its policies there)")
     dev = resolve_device(device)
-    ck = load_checkpoint(run / POLICY_FILE, map_location=dev)
-    policies = ck.state["policies"]
-    options = [w for w in ((which, "last") if which == "best" else (which,)) if w in policies]
-    if not options:
-        raise ValueError(f"{run / POLICY_FILE} holds no '{which}' policy (it has: {', '.join(sorted(policies))})")
+    used, state, counters = read_policy_file(run, which, dev)
     policy = build_sac_policy(obs_space, settings).to(dev)
-    policy.load_state_dict(policies[options[0]])
+    policy.load_state_dict(state)
     policy.set_training_mode(False)
-    counters = ck.meta.get("checkpoints", {}).get(options[0], {})
-    config["checkpoint"] = {"which": options[0], **{k: counters[k] for k in ("step", "episodes", "best_success")
-                                                    if k in counters}}
+    config["checkpoint"] = checkpoint_record(used, counters)
     return SB3RunAgent(policy, config)

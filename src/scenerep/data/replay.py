@@ -257,13 +257,15 @@ class ReplayBuffer:
         )
         return rows_BW, valid_BW
 
-    def nstep_rows(self, idx_B: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def nstep_rows(self, idx_B: np.ndarray, n: int, sampleable: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
         """Rows of the transitions t..t+n-1 that an n-step target uses [B, n] and which of
         them it uses: consecutive transitions of t's episode, complete, up to and including
         the first that ends the episode (a target never crosses into another episode)."""
         offset_N = np.arange(n)
         rows_BN = (idx_B[:, None] + offset_N) % self.capacity
-        same_BN = (self.sampleable()[rows_BN] & (self.episode[rows_BN] == self.episode[idx_B][:, None])
+        ok = self.sampleable() if sampleable is None else sampleable
+        same_BN = (ok[rows_BN] & (self.episode[rows_BN] == self.episode[idx_B][:, None])
                    & (self.step[rows_BN] == self.step[idx_B][:, None] + offset_N))
         ended_BN = self.terminated[rows_BN] | self.truncated[rows_BN]
         ended_before_BN = np.cumsum(ended_BN, axis=1) - ended_BN
@@ -274,8 +276,9 @@ class ReplayBuffer:
                bootstrap: str = "gamma_n") -> ReplayBatch:
         """Uniform minibatch of complete transitions with their future windows; with
         `n_step` > 1 also the n-step return fields (`nstep_*`, see `ReplayBatch`)."""
+        ok = self.sampleable() if idx is None or n_step > 1 else None  # computed once per batch
         if idx is None:
-            candidates = np.flatnonzero(self.sampleable())
+            candidates = np.flatnonzero(ok)
             if len(candidates) == 0:
                 raise ValueError("replay buffer holds no complete transition yet")
             idx = candidates[self.rng.integers(0, len(candidates), batch_size)]
@@ -297,7 +300,7 @@ class ReplayBuffer:
         if n_step > 1:
             if bootstrap not in ("gamma_n", "gamma"):
                 raise ValueError(f"unknown n-step bootstrap {bootstrap!r}; valid: gamma_n, gamma")
-            rows_BN, used_BN = self.nstep_rows(idx, n_step)
+            rows_BN, used_BN = self.nstep_rows(idx, n_step, ok)
             m_B = used_BN.sum(1)  # >= 1: transition t itself is always used
             ret_B = (self.reward[rows_BN].astype(np.float64) * used_BN * gamma ** np.arange(n_step)).sum(1)
             last_B = rows_BN[np.arange(len(idx)), m_B - 1]

@@ -137,6 +137,28 @@ def write_policy_file(out: Path, which: str, policy_state: dict, config: dict, c
                     include_rng=False)
 
 
+def preference(which: str) -> tuple[str, ...]:
+    """The policies that answer a request for `which`, in order: a run without a best
+    window yet gives its last one."""
+    return (which, "last") if which == "best" else (which,)
+
+
+def read_policy_file(run: Path, which: str, map_location: Any = "cpu") -> tuple[str, dict, dict[str, Any]]:
+    """(the policy used, its state, its counters) from `run/policy.pt`, by `preference`."""
+    path = Path(run) / POLICY_FILE
+    ck = load_checkpoint(path, map_location=map_location)
+    policies = ck.state["policies"]
+    options = [w for w in preference(which) if w in policies]
+    if not options:
+        raise ValueError(f"{path} holds no '{which}' policy (it has: {', '.join(sorted(policies))})")
+    return options[0], policies[options[0]], ck.meta.get("checkpoints", {}).get(options[0], {})
+
+
+def checkpoint_record(which: str, counters: Mapping[str, Any]) -> dict[str, Any]:
+    """What a run's config says of the checkpoint an agent was loaded from (eval.json keeps it)."""
+    return {"which": which, **{k: counters[k] for k in ("step", "episodes", "best_success") if k in counters}}
+
+
 class ProgressLog:
     """progress.csv and the TensorBoard events of a run folder, written row by row.
 

@@ -31,6 +31,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -121,6 +122,19 @@ class Counters:
     losses: dict[str, float] = field(default_factory=dict)
     """The latest update's losses: logged until the next update (PPO's come once per
     rollout), so a resumed run logs the same rows (older checkpoints: empty)."""
+
+
+def new_best_success(outcomes: Sequence[str], policy_episodes: int, best_success: float) -> float | None:
+    """The success rate over the last 20 training episodes if it makes a new `best` (the
+    paper selects its test policy so), else None. Ties go to the later policy, which
+    trained longer. Only windows of episodes that the policy drove count: warm-up episodes
+    act at random, and a random driver's luck (80% over a window on SMARTS' left turn)
+    would otherwise crown an untrained network. (policy_episodes <= len(outcomes), so this
+    also waits for the first full window.) Shared by every trainer (`scenerep.sb3` too)."""
+    if policy_episodes < WINDOW:
+        return None
+    rate = outcome_rates(outcomes[-WINDOW:])["success_rate"]
+    return rate if rate >= best_success and rate > 0 else None
 
 
 class Trainer:
@@ -351,17 +365,9 @@ class Trainer:
 
     # ------------------------------------------------------------ checkpoints
     def _maybe_save_best(self) -> None:
-        """`best` = highest success rate over the last 20 training episodes (the paper
-        selects its test policy so); ties go to the later policy, which trained longer.
-        Only windows of episodes that the policy drove count: warm-up episodes act at
-        random, and a random driver's luck (80% over a window on SMARTS' left turn) would
-        otherwise crown an untrained network. (policy_episodes <= len(outcomes), so this
-        also waits for the first full window.)"""
         c = self.counters
-        if c.policy_episodes < WINDOW:
-            return
-        rate = self._rates()["success_rate"]
-        if rate >= c.best_success and rate > 0:
+        rate = new_best_success(c.outcomes, c.policy_episodes, c.best_success)
+        if rate is not None:
             c.best_success, c.best_step = rate, c.step
             self._write_dir("best", with_replay=False)
 
