@@ -90,8 +90,8 @@ def overtake_success(agent, preset: str) -> float:
                     env_kwargs=env_kwargs)["success_rate"]
 
 
-def _trained_success(tmp_path, preset: str, lr: float | None = None) -> float:
-    trainer = train_on_overtake(tmp_path / preset, preset, overrides=None if lr is None else {"lr": lr})
+def _trained_success(tmp_path, preset: str, overrides: dict | None = None) -> float:
+    trainer = train_on_overtake(tmp_path / preset, preset, overrides=overrides)
     return overtake_success(trainer.agent, preset)
 
 
@@ -132,5 +132,7 @@ def test_decision_transformer_learns_from_successful_episodes(random_success):
 
 
 def test_negative_control_without_learning_fails_the_margin(tmp_path, random_success):
-    success = _trained_success(tmp_path, "scenerep", lr=0.0)
+    """The same run with the warm-up covering every step: no update ever happens, so the
+    tested policy is the initial network, and the margin must not be met."""
+    success = _trained_success(tmp_path, "scenerep", overrides={"warmup_steps": STEPS})
     assert success < random_success + MARGIN, (success, random_success)
