@@ -30,6 +30,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--buffer-size", type=int, default=d.buffer_size, help=f"replay capacity (default: {d.buffer_size})")
     p.add_argument("--warmup-steps", type=int, default=d.warmup_steps,
                    help=f"random actions before learning starts (default: {d.warmup_steps})")
+    p.add_argument("--init-alpha", type=float, default=d.init_alpha,
+                   help=f"initial entropy coefficient, auto-tuned from there (default: {d.init_alpha:g}; "
+                        "our mst runs on left_turn used 0.1)")
+    p.add_argument("--tau", type=float, default=d.tau, help=f"Polyak weight of the target critics (default: {d.tau:g})")
     p.add_argument("--width", type=int, default=d.width, help=f"MST width (default: {d.width})")
     p.add_argument("--heads", type=int, default=d.heads, help=f"MST attention heads (default: {d.heads})")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
@@ -39,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         settings = SB3Config(batch_size=args.batch_size, lr=args.lr, buffer_size=args.buffer_size,
-                             warmup_steps=args.warmup_steps, width=args.width, heads=args.heads)
+                             warmup_steps=args.warmup_steps, width=args.width, heads=args.heads,
+                             init_alpha=args.init_alpha, tau=args.tau)
         train_sb3(args.out, scenario=args.scenario, steps=args.steps, seed=args.seed, frame_skip=args.frame_skip,
                   settings=settings, device=args.device, backend_kwargs=backend_kwargs_from_args(args),
                   progress=True)
