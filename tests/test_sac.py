@@ -209,6 +209,9 @@ def test_bench_learner_smoke(tmp_path):
     for key in ("full_update_ms", "mlp_sac_update_ms", "ratio", "replay_bytes_per_transition"):
         assert res[key] > 0
     assert (tmp_path / "bench.json").exists()
+    every = bench_learner(None, iters=1, warmup=1, config=SACConfig(**{**cfg.to_dict(), "update_every": 4}), fill=100)
+    assert every["agent_step_ms"] == pytest.approx(every["full_update_ms"] / 4, rel=1e-2)
+    assert every["minutes_per_100k"] == pytest.approx(every["agent_step_ms"] * 100_000 / 60_000, rel=1e-2)
 
 
 def test_slt_target_spread_tells_varied_targets_from_collapsed_ones():
@@ -379,3 +382,18 @@ def test_nstep_targets_reach_the_critic_and_one_step_is_unchanged(batches):
 
     with pytest.raises(ValueError, match="n-step"):
         build_agent("drq", env_observation_space(CFG, RasterConfig()), default_config("drq", n_step=3))
+
+
+@pytest.mark.slow
+def test_compiled_encoders_give_the_eager_losses(batches):
+    """`train --compile`: the compiled scenerep agent's updates match the eager agent's
+    (same seed, same batches) to float rounding, and its state dict is the eager one's."""
+    eager, compiled = agent(), agent()
+    compiled.compile_encoders()
+    assert compiled.state_dict()["models"].keys() == eager.state_dict()["models"].keys()
+    for b in batches[:2]:
+        le, lc = eager.update(b), compiled.update(b)
+        for key in ("loss_critic", "loss_actor", "loss_slt"):
+            assert lc[key] == pytest.approx(le[key], rel=1e-4, abs=1e-5), key
+    obs = {k: torch.as_tensor(v) for k, v in random_scene(np.random.default_rng(1), CFG).items()}
+    assert np.allclose(compiled.act(obs, deterministic=True), eager.act(obs, deterministic=True), atol=1e-5)

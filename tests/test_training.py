@@ -187,3 +187,25 @@ def test_simulator_worker_ends_quietly_when_the_trainer_is_gone():
     trainer_end.send(("describe", ()))
     trainer_end.close()
     assert _worker(worker_end, {"scenario": "left_turn"}) is None
+
+
+@pytest.mark.parametrize("every, mode, updates, batch", [(1, "batch", 80, 8), (4, "batch", 20, 32),
+                                                         (4, "gradient_steps", 80, 8)])
+def test_update_every_sets_how_many_updates_on_how_large_batches(tmp_path, every, mode, updates, batch):
+    """The speed option `update_every` K: every K-th step after the warm-up, one update on
+    a K-times batch, or K updates; K = 1 is one update per step (Algorithm 1)."""
+    cfg = TrainConfig(agent="mst", scenario="overtake", steps=120, seed=0, log_every=40, checkpoint_every=1,
+                      threads=1, overlap=False)
+    trainer = make_trainer(cfg, SACConfig(**TINY, update_every=every, update_every_mode=mode), tmp_path / "run",
+                           progress=False)
+    sizes, update = [], trainer.agent.update
+
+    def recording_update(b):
+        sizes.append(b.action.shape[0])
+        return update(b)
+
+    trainer.agent.update = recording_update
+    trainer.train()
+    assert trainer.agent.num_updates == updates and set(sizes) == {batch}
+    with pytest.raises(ValueError, match="update_every_mode"):
+        SACConfig(update_every_mode="sometimes")

@@ -179,6 +179,11 @@ def make_trainer(cfg: TrainConfig, agent_cfg, out: Path, resume: bool = False, p
         env = make_train_env(cfg)
         try:
             learner = build_learner(cfg.agent, env.observation_space, agent_cfg, device, cfg.seed)
+            if cfg.compile:
+                if not hasattr(learner.agent, "compile_encoders"):
+                    raise ValueError(f"--compile: agent {cfg.agent!r} has no encoders to compile; valid: "
+                                     f"{', '.join(PRESETS)}")
+                learner.agent.compile_encoders()
             return Trainer(cfg, learner, env, out, device, resume=resume, progress=progress, lock=lock, label=label)
         except BaseException:
             env.close()

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from scenerep.agents.sac import SACConfig
-from scenerep.bench.learner import MLPSAC, _flat, random_scene
+from scenerep.bench.learner import MLPSAC, _flat, check_device, random_scene, synchronize
 from scenerep.data.episodes import Episode, EpisodeDataset
 from scenerep.data.replay import ReplayBuffer
 from scenerep.envs.scenario_env import env_observation_space
@@ -90,8 +90,8 @@ class _Bench:
     """One agent: `step()` runs one timed update on prepared data; `prepare()` is untimed."""
 
     def __init__(self, name: str, row: dict[str, Any], prepare: Callable[[], Any], step: Callable[[Any], Any],
-                 per_update_steps: int | None) -> None:
-        self.name, self.row, self.prepare, self.step = name, row, prepare, step
+                 per_update_steps: int | None, device: torch.device = torch.device("cpu")) -> None:
+        self.name, self.row, self.prepare, self.step, self.device = name, row, prepare, step, device
         self.per_update_steps = per_update_steps  # agent steps per update (None: offline)
         self.times: list[float] = []
 
@@ -99,18 +99,19 @@ class _Bench:
         data = self.prepare()
         t0 = time.perf_counter()
         self.step(data)
+        synchronize(self.device)
         dt = (time.perf_counter() - t0) * 1e3
         if record:
             self.times.append(dt)
 
 
 def _sac_bench(name: str, cfg: SACConfig, space: gym.spaces.Dict, state_cfg: StateConfig, rows: int,
-               rng: np.random.Generator, seed: int, buffers: dict) -> _Bench:
-    agent = build_agent(name, space, cfg, "cpu", seed)
+               rng: np.random.Generator, seed: int, buffers: dict, device: torch.device) -> _Bench:
+    agent = build_agent(name, space, cfg, str(device), seed)
     horizon = cfg.slt_horizon if agent.use_slt else 0
     key = (tuple(space.spaces), horizon)
     if key not in buffers:
-        buffer = ReplayBuffer(space, rows + rows // 10 + 10, future_horizon=horizon, seed=seed + 2)
+        buffer = ReplayBuffer(space, rows + rows // 10 + 10, future_horizon=horizon, seed=seed + 2, device=device)
         _fill(buffer, rng, rows, lambda: _random_obs(rng, space, state_cfg))
         buffers[key] = buffer
     buffer = buffers[key]
@@ -120,11 +121,11 @@ def _sac_bench(name: str, cfg: SACConfig, space: gym.spaces.Dict, state_cfg: Sta
         note += f", {space[BEV].shape[0]}x{space[BEV].shape[1]}x{space[BEV].shape[2]} frames + scene state stored"
     row = {"batch": batch, "bytes_per_transition": buffer.bytes_per_transition, "buffer_rows": len(buffer),
            "note": note}
-    return _Bench(name, row, lambda: buffer.sample(cfg.batch_size), agent.update, 1)
+    return _Bench(name, row, lambda: buffer.sample(cfg.batch_size), agent.update, 1, device)
 
 
-def _ppo_bench(cfg, space: gym.spaces.Dict, rng: np.random.Generator, seed: int) -> _Bench:
-    agent = build_agent("ppo", space, cfg, "cpu", seed)
+def _ppo_bench(cfg, space: gym.spaces.Dict, rng: np.random.Generator, seed: int, device: torch.device) -> _Bench:
+    agent = build_agent("ppo", space, cfg, str(device), seed)
     image_space = gym.spaces.Dict({BEV: space[BEV]})
     rollout = agent.new_rollout(image_space)
     # Real collection-time u, log-probs and values (so the PPO ratio stays near 1).
@@ -150,12 +151,12 @@ def _ppo_bench(cfg, space: gym.spaces.Dict, rng: np.random.Generator, seed: int)
            "bytes_per_transition": _rollout_bytes_per_step(rollout), "rollout_steps": cfg.rollout_steps,
            "note": f"one update = whole rollout ({cfg.rollout_steps // cfg.minibatch_size * cfg.epochs} "
                    f"minibatch steps); per agent step = / {cfg.rollout_steps}"}
-    return _Bench("ppo", row, prepare, agent.update, cfg.rollout_steps)
+    return _Bench("ppo", row, prepare, agent.update, cfg.rollout_steps, device)
 
 
 def _dt_bench(cfg, space: gym.spaces.Dict, state_cfg: StateConfig, rows: int, rng: np.random.Generator,
-              seed: int) -> _Bench:
-    agent = build_agent("dt", space, cfg, "cpu", seed)
+              seed: int, device: torch.device) -> _Bench:
+    agent = build_agent("dt", space, cfg, str(device), seed)
     episodes, total = [], 0
     while total < rows:
         T = int(min(rows - total, max(2, rng.geometric(1 / 60))))
@@ -169,7 +170,8 @@ def _dt_bench(cfg, space: gym.spaces.Dict, state_cfg: StateConfig, rows: int, rn
     row = {"batch": f"{cfg.batch_size} x {cfg.context} ctx", "bytes_per_transition": _dataset_bytes_per_step(ds),
            "dataset_steps": ds.num_steps,
            "note": f"offline ({cfg.state_encoder} state encoder): ms per gradient update, no agent steps"}
-    return _Bench("dt", row, lambda: ds.sample_windows(cfg.batch_size, cfg.context, window_rng), agent.update, None)
+    return _Bench("dt", row, lambda: ds.sample_windows(cfg.batch_size, cfg.context, window_rng), agent.update, None,
+                  device)
 
 
 def bench_baselines(
@@ -182,6 +184,7 @@ def bench_baselines(
     quick: bool = False,
     ppo_repeats: int = 2,
     buffer_rows: int | None = None,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Median ms per update of each agent (default configs) and of the MLP SAC reference.
 
@@ -191,13 +194,15 @@ def bench_baselines(
     `threads`, `torch`, `load_avg` and the settings. `quick` shrinks the data (buffers of
     300 rows, a PPO rollout of 64 steps x 1 epoch) for tests; `buffer_rows` sets the replay
     and dataset size (default 2000, 300 with `quick`). PPO is timed `ppo_repeats` times
-    (its update is a whole rollout). `threads` sets torch's intra-op threads for this call.
+    (its update is a whole rollout). `threads` sets torch's intra-op threads for this call;
+    `device` is where every learner and the reference run (synchronised on CUDA).
     """
     if threads is not None:
         previous = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
-            return bench_baselines(agents, iters, warmup, seed, json_path, None, quick, ppo_repeats, buffer_rows)
+            return bench_baselines(agents, iters, warmup, seed, json_path, None, quick, ppo_repeats, buffer_rows,
+                                   device)
         finally:
             torch.set_num_threads(previous)
     unknown = [a for a in agents if a not in LEARNED]
@@ -206,6 +211,7 @@ def bench_baselines(
     if iters < 1:
         raise ValueError(f"iters must be >= 1, got {iters}")
     rows = buffer_rows if buffer_rows is not None else (300 if quick else 2_000)
+    dev = check_device(device)
     state_cfg = StateConfig()
     scene_space = env_observation_space(state_cfg)
     image_space = env_observation_space(state_cfg, RasterConfig())
@@ -218,27 +224,28 @@ def bench_baselines(
         space = image_space if name in IMAGE_AGENTS else scene_space
         if name == "ppo":
             cfg = default_config("ppo", **(dict(rollout_steps=64, epochs=1) if quick else {}))
-            benches.append(_ppo_bench(cfg, space, rng, seed))
+            benches.append(_ppo_bench(cfg, space, rng, seed, dev))
         elif name == "dt":
-            benches.append(_dt_bench(default_config("dt"), space, state_cfg, rows, rng, seed))
+            benches.append(_dt_bench(default_config("dt"), space, state_cfg, rows, rng, seed, dev))
         else:
-            benches.append(_sac_bench(name, default_config(name), space, state_cfg, rows, rng, seed, buffers))
+            benches.append(_sac_bench(name, default_config(name), space, state_cfg, rows, rng, seed, buffers, dev))
 
     # The reference: plain MLP SAC on the flattened scene state, batch 32.
     ref_cfg = SACConfig()
     key = (tuple(scene_space.spaces), 0)
     if key not in buffers:
-        buffers[key] = ReplayBuffer(scene_space, rows + rows // 10 + 10, future_horizon=0, seed=seed + 2)
+        buffers[key] = ReplayBuffer(scene_space, rows + rows // 10 + 10, future_horizon=0, seed=seed + 2,
+                                    device=dev)
         _fill(buffers[key], rng, rows, lambda: _random_obs(rng, scene_space, state_cfg))
     ref_buffer = buffers[key]
     sample = ref_buffer.sample(MLP_BATCH)
-    mlp = MLPSAC(_flat(sample.obs).shape[1], lr=ref_cfg.lr)
+    mlp = MLPSAC(_flat(sample.obs).shape[1], lr=ref_cfg.lr, device=dev)
 
     def mlp_prepare():
         b = ref_buffer.sample(MLP_BATCH)
         return _flat(b.obs), b.action, b.reward, _flat(b.next_obs), b.done
 
-    ref = _Bench("mlp-sac", {}, mlp_prepare, lambda args: mlp.update(*args), 1)
+    ref = _Bench("mlp-sac", {}, mlp_prepare, lambda args: mlp.update(*args), 1, dev)
     setup_s = time.perf_counter() - t_setup
 
     # PPO: only `ppo_repeats` timed updates, spread evenly over the measured rounds, no warm-up.
@@ -271,6 +278,7 @@ def bench_baselines(
         "mlp_sac": {"update_ms": round(mlp_ms, 3), "batch": MLP_BATCH, "flat_obs_dim": int(_flat(sample.obs).shape[1]),
                     "bytes_per_transition": ref_buffer.bytes_per_transition, "timed": len(ref.times)},
         "threads": torch.get_num_threads(),
+        "device": str(dev),
         "torch": torch.__version__,
         "load_avg": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
         "iters": iters, "warmup": warmup, "ppo_repeats": n_ppo, "quick": quick, "buffer_rows": rows, "seed": seed,

@@ -107,17 +107,33 @@ def fill_replay(
         obs = random_scene(rng, state_cfg) if end else next_obs
 
 
+def check_device(device: str) -> torch.device:
+    """The torch device a bench runs on; a clear error where CUDA is asked for and absent."""
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: CUDA is not available on this machine (valid here: cpu)")
+    return dev
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for the device's queued work, so wall time measures it (a no-op on CPU)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 class MLPSAC:
     """Plain SAC (CleanRL-style) with 256x256 MLPs on the flattened state: the baseline."""
 
-    def __init__(self, obs_dim: int, action_dim: int = ACTION_DIM, hidden: int = 256, lr: float = 1e-4) -> None:
+    def __init__(self, obs_dim: int, action_dim: int = ACTION_DIM, hidden: int = 256, lr: float = 1e-4,
+                 device: torch.device | str = "cpu") -> None:
         def mlp(i: int, o: int) -> nn.Sequential:
-            return nn.Sequential(nn.Linear(i, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, o))
+            return nn.Sequential(nn.Linear(i, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, o)).to(device)
 
         self.qf1, self.qf2 = mlp(obs_dim + action_dim, 1), mlp(obs_dim + action_dim, 1)
         self.qf1_target, self.qf2_target = copy.deepcopy(self.qf1), copy.deepcopy(self.qf2)
         self.actor = mlp(obs_dim, 2 * action_dim)
-        self.log_alpha = torch.zeros((), requires_grad=True)
+        self.log_alpha = torch.zeros((), requires_grad=True, device=device)
         self.q_optimizer = torch.optim.Adam([*self.qf1.parameters(), *self.qf2.parameters()], lr=lr, fused=True)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
@@ -173,55 +189,72 @@ def bench_learner(
     fill: int = 2_000,
     seed: int = 0,
     threads: int | None = None,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Time one full update (SAC + SLT) and one plain MLP-SAC update at the same batch size.
 
     Returns (and optionally writes as JSON) `full_update_ms`, `mlp_sac_update_ms`, `ratio`,
     `replay_bytes_per_transition`, plus `sample_ms` (replay sampling, not in the update
-    time), `threads`, `batch_size` and the config used. Times are medians of wall time,
-    the two updates interleaved so both see the same load on a shared machine.
-    `threads` sets torch's intra-op threads for this call only (restored after).
+    time), `threads`, `batch_size`, `device`, `minutes_per_100k` (the updates of 100k
+    agent steps at one update per step, or per `update_every` steps) and the config used.
+    Times are medians of wall time, the two updates interleaved so both see the same load
+    on a shared machine; on CUDA each is synchronised. `threads` sets torch's intra-op
+    threads for this call only (restored after).
     """
     if threads is not None:
         previous = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
-            return bench_learner(json_path, iters, warmup, config, preset, fill, seed)
+            return bench_learner(json_path, iters, warmup, config, preset, fill, seed, device=device)
         finally:
             torch.set_num_threads(previous)
+    dev = check_device(device)
     cfg = config or SACConfig()
     state_cfg = StateConfig()
     rng = np.random.default_rng(seed)
-    buffer = ReplayBuffer(state_cfg, capacity=cfg.buffer_size, future_horizon=cfg.slt_horizon, seed=seed)
+    buffer = ReplayBuffer(state_cfg, capacity=cfg.buffer_size, future_horizon=cfg.slt_horizon, seed=seed,
+                          device=dev)
     fill_replay(buffer, rng, min(fill, cfg.buffer_size - 2), state_cfg=state_cfg)
-    agent = build_agent(preset, observation_space(state_cfg), cfg, seed=seed)
+    agent = build_agent(preset, observation_space(state_cfg), cfg, str(dev), seed=seed)
+    batch_rows = cfg.batch_size * (cfg.update_every if cfg.update_every_mode == "batch" else 1)
 
     n = iters + warmup
     t0 = time.perf_counter()
-    batches = [buffer.sample(cfg.batch_size) for _ in range(n)]
+    batches = [buffer.sample(batch_rows) for _ in range(n)]
     sample_ms = (time.perf_counter() - t0) * 1e3 / n
     obs_dim = _flat(batches[0].obs).shape[1]
-    baseline = MLPSAC(obs_dim, lr=cfg.lr)
-    flat = [(_flat(b.obs), b.action, b.reward, _flat(b.next_obs), b.done) for b in batches]
+    baseline = MLPSAC(obs_dim, lr=cfg.lr, device=dev)
+    flat = [(_flat(b.obs)[: cfg.batch_size], b.action[: cfg.batch_size], b.reward[: cfg.batch_size],
+             _flat(b.next_obs)[: cfg.batch_size], b.done[: cfg.batch_size]) for b in batches]
 
     # Interleave the two so both see the same machine load (this CPU is shared).
     full_times, mlp_times = [], []
     for i in range(n):
         t0 = time.perf_counter()
         agent.update(batches[i])
+        synchronize(dev)
         t1 = time.perf_counter()
         baseline.update(*flat[i])
+        synchronize(dev)
         t2 = time.perf_counter()
         if i >= warmup:
             full_times.append((t1 - t0) * 1e3)
             mlp_times.append((t2 - t1) * 1e3)
     full_ms = statistics.median(full_times)
     mlp_ms = statistics.median(mlp_times)
+    # Agent steps per update: 1, or `update_every` K (one K-times batch, or K updates of
+    # which this times one).
+    per_step_ms = full_ms / cfg.update_every if cfg.update_every_mode == "batch" else full_ms
 
     result = {
         "full_update_ms": round(full_ms, 3),
         "mlp_sac_update_ms": round(mlp_ms, 3),
-        "ratio": round(full_ms / mlp_ms, 3),
+        "ratio": round(per_step_ms / mlp_ms, 3),
+        "agent_step_ms": round(per_step_ms, 3),
+        "minutes_per_100k": round(per_step_ms * 100_000 / 60_000, 1),
+        "device": str(dev),
+        "update_every": cfg.update_every,
+        "update_every_mode": cfg.update_every_mode,
         "replay_bytes_per_transition": buffer.bytes_per_transition,
         "sample_ms": round(sample_ms, 3),
         "threads": torch.get_num_threads(),
@@ -230,11 +263,14 @@ def bench_learner(
         "flat_obs_dim": obs_dim,
         "config": cfg.to_dict(),
     }
+    every = (f", every {cfg.update_every} steps ({cfg.update_every_mode}): {per_step_ms:.1f} ms per agent step"
+             if cfg.update_every > 1 else "")
     print(
-        f"full update ({preset}, batch {cfg.batch_size}, T_f {cfg.slt_horizon}, width {cfg.width}, "
-        f"bf16 {cfg.bf16_autocast}): {full_ms:.1f} ms | MLP SAC 256x256: {mlp_ms:.2f} ms | "
-        f"ratio {full_ms / mlp_ms:.2f} | replay {buffer.bytes_per_transition} B/transition | "
-        f"sample {sample_ms:.2f} ms | threads {torch.get_num_threads()}"
+        f"full update ({preset}, batch {batch_rows}, T_f {cfg.slt_horizon}, width {cfg.width}, "
+        f"bf16 {cfg.bf16_autocast}, {dev}): {full_ms:.1f} ms{every} | MLP SAC 256x256: {mlp_ms:.2f} ms | "
+        f"ratio {per_step_ms / mlp_ms:.2f} | {per_step_ms * 100_000 / 60_000:.0f} min of updates per 100k steps | "
+        f"replay {buffer.bytes_per_transition} B/transition | sample {sample_ms:.2f} ms | "
+        f"threads {torch.get_num_threads()}"
     )
     if json_path is not None:
         Path(json_path).write_text(json.dumps(result, indent=1))

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, NoReturn
 
+from scenerep.agents.sac import UPDATE_EVERY_MODES
 from scenerep.backends import BACKENDS
 from scenerep.cli.analyze import add_parser as add_analyze_parser
 from scenerep.cli.options import (
@@ -107,15 +108,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise ValueError("bench train times one --scenario")
         result = bench_train(args.agent or ["scenerep", "mst"], scenarios[0], steps=args.steps or 1000,
                              warmup=args.warmup_steps, frame_skip=args.frame_skip or 3, batch_size=args.batch_size,
-                             threads=args.threads, device=args.device, sb3=not args.no_sb3)
+                             threads=args.threads, device=args.device, sb3=not args.no_sb3,
+                             update_every=args.update_every, update_every_mode=args.update_every_mode)
     else:
+        from scenerep.agents.sac import SACConfig
         from scenerep.bench.baselines import bench_baselines
         from scenerep.bench.learner import bench_learner
 
-        result = bench_learner(threads=args.threads)
+        cfg = SACConfig(batch_size=args.batch_size, update_every=args.update_every,
+                        update_every_mode=args.update_every_mode)
+        result = bench_learner(config=cfg, threads=args.threads, device=args.device)
         if not args.scenerep_only:
             print()
-            result = {"scenerep": result, "baselines": bench_baselines(threads=args.threads)}
+            result = {"scenerep": result, "baselines": bench_baselines(threads=args.threads, device=args.device)}
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0
@@ -297,8 +302,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="`bench train`: agent(s) to time (repeatable; default: scenerep and mst)")
     b.add_argument("--warmup-steps", type=nonnegative_int, default=500,
                    help="`bench train`: random-action steps before the timed steps (default 500)")
-    b.add_argument("--batch-size", type=positive_int, default=32, help="`bench train`: batch size of every learner")
-    b.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="`bench train`: the learners' device")
+    b.add_argument("--batch-size", type=positive_int, default=32, help="`bench learner` (its scenerep row) and `bench train`: batch size of every learner")
+    b.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
+                   help="`bench learner` and `bench train`: the learners' device")
+    b.add_argument("--update-every", type=positive_int, default=1,
+                   help="`bench learner` (its scenerep row) and `bench train`: the speed option K of "
+                        "`train --update-every` (default 1: one update per step)")
+    b.add_argument("--update-every-mode", default="batch", choices=UPDATE_EVERY_MODES,
+                   help="with --update-every K > 1: one update on a K-times batch, or K updates")
     b.add_argument("--no-sb3", action="store_true", help="`bench train`: skip Stable-Baselines3 (not installed)")
     b.add_argument("--threads", type=nonnegative_int, default=1,
                    help="torch threads for `bench learner` (1, as the trainer uses by default; 0: torch's)")

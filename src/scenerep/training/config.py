@@ -46,6 +46,10 @@ class TrainConfig(DictConfig):
     thread, is fastest for these small kernels on two cores, and is bit-reproducible."""
     overlap: bool = True
     """Step the simulator in a worker process while the learner updates."""
+    compile: bool = False
+    """`torch.compile` the encoders of a SAC-family learner for this run (static shapes;
+    a few minutes of compilation at the start, cached on disk for the next run; the
+    numbers are the same to float rounding). Evaluation and policy files stay eager."""
     log_every: int = 200
     """Agent steps between progress.csv rows."""
     checkpoint_every: int = 10

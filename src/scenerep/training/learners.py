@@ -83,14 +83,28 @@ class OffPolicyLearner:
         return self.agent.act(obs, deterministic=False)
 
     def update_due(self, step: int) -> bool:
-        return step >= self.cfg.warmup_steps and len(self.buffer) >= self.cfg.batch_size
+        """Algorithm 1: from the end of the warm-up, every step (with `update_every` K,
+        every K-th step counted from the warm-up's end)."""
+        cfg = self.cfg
+        return (step >= cfg.warmup_steps and len(self.buffer) >= cfg.batch_size
+                and (step - cfg.warmup_steps) % cfg.update_every == 0)
 
     def update(self, step: int) -> dict[str, float]:
+        """One round of updates: one on `batch_size` samples, or with `update_every` K > 1
+        one on K x `batch_size` (mode `batch`) or K in a row (mode `gradient_steps`; the
+        last one's losses are returned)."""
         cfg = self.cfg
-        if cfg.n_step > 1:
-            return self.agent.update(self.buffer.sample(cfg.batch_size, n_step=cfg.n_step, gamma=cfg.gamma,
-                                                        bootstrap=cfg.n_step_bootstrap))
-        return self.agent.update(self.buffer.sample(cfg.batch_size))
+        K = cfg.update_every
+        batch_size, rounds = cfg.batch_size, 1
+        if K > 1:
+            batch_size, rounds = (K * cfg.batch_size, 1) if cfg.update_every_mode == "batch" else (cfg.batch_size, K)
+        for _ in range(rounds):
+            if cfg.n_step > 1:
+                losses = self.agent.update(self.buffer.sample(batch_size, n_step=cfg.n_step, gamma=cfg.gamma,
+                                                              bootstrap=cfg.n_step_bootstrap))
+            else:
+                losses = self.agent.update(self.buffer.sample(batch_size))
+        return losses
 
     def store(self, obs, action, reward, next_obs, terminated, truncated) -> None:
         self.buffer.add(obs, action, reward, next_obs, terminated, truncated)
