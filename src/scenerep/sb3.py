@@ -2,7 +2,7 @@
 baseline's encoder, as an SB3 features extractor) and `train_sb3`, SB3's SAC trained into
 a run folder of this project, so `scenerep evaluate --run` and `scenerep report` read it
 like any other run. Optional: importing this module needs `stable-baselines3` (the
-`[bench]` extra). Usage: docs/sb3.md.
+`[bench]` extra). Usage: docs/guide/sb3.md.
 
 A run of `train_sb3` (`train.agent` = `SB3_AGENT`, "sb3-sac-mst"; `scenerep.runs.load_agent`
 hands such runs to `load_sb3_agent`) holds config.json, progress.csv and

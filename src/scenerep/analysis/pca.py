@@ -7,7 +7,7 @@ each state K actions drawn from the policy and K drawn uniformly from [-1, 1]^2;
 `features="critic-input"`, [h, mean of the two Q heads' ReLU action embeddings], the vector
 the heads' first hidden layers read) and its value q = (Q1 + Q2) / 2.
 
-PCA and separability (docs/analysis.md gives the reasoning where the paper is terse):
+PCA and separability (docs/guide/analysis.md gives the reasoning where the paper is terse):
 the points are centred (not scaled: the critic reads these units) and projected on their
 first two principal components; each component is then min-max normalised to [0, 1].
 The Q values group into the middle M (25th <= q <= 75th percentile), the top T
@@ -225,6 +225,6 @@ def analyze_pca(runs: Sequence[Path], scenario: str, episodes: int, out: Path, *
               "minQ": r["min_q"]} for r in rows if r["actions"] == "all"]
     write_markdown(table, out / "separability.md",
                    f"Table VI: separability of the Q values in the PCA plane (policy and uniform actions together; "
-                   f"extreme groups beyond the {extreme:g}th percentiles; see docs/analysis.md)")
+                   f"extreme groups beyond the {extreme:g}th percentiles; see docs/guide/analysis.md)")
     write_csv(point_rows, out / "pca_points.csv")
     return [png, out / "separability.csv", out / "separability.md", out / "pca_points.csv"]

@@ -1,6 +1,6 @@
 """`scenerep analyze attention|trajectories|speed|pca`: the paper's analysis figures (the
 attention figure, Fig. 9, 10, 11 and Table VI) from run folders and evaluations
-(`scenerep.analysis`; how each is computed: docs/analysis.md)."""
+(`scenerep.analysis`; how each is computed: docs/guide/analysis.md)."""
 
 from __future__ import annotations
 
