@@ -5,6 +5,9 @@ site_description: RL decision-making for urban autonomous driving with the Scene
 docs_dir: docs
 site_dir: site
 strict: true
+# the page generators are build scripts, not pages
+exclude_docs: |
+  *.py
 
 theme:
   name: material
@@ -34,7 +37,8 @@ plugins:
   - search
   - gen-files:
       scripts:
-        - docs/gen_pages.py
+        - docs/gen_config_reference.py
+        - docs/gen_results_page.py
   - mkdocstrings:
       default_handler: python
       handlers:
@@ -56,19 +60,43 @@ plugins:
 
 nav:
   - Home: index.md
-  - guide/analysis.md
-  - guide/sb3.md
-  - guide/smarts.md
+  - Getting started: guide/getting-started.md
+  - User guide:
+      - Scenarios and backends: guide/scenarios.md
+      - SMARTS backend: guide/smarts.md
+      - Scene state, action, reward, outcomes: guide/state.md
+      - Training: guide/training.md
+      - Evaluation: guide/evaluation.md
+      - Sweeps on a cluster: guide/sweeps.md
+      - Reports and analyses: guide/reports.md
+      - Analysis figures: guide/analysis.md
+      - Stable-Baselines3: guide/sb3.md
+      - Package layout: guide/layout.md
+  - Configuration reference: reference/config.md
   - API reference:
-      - reference/api/envs.md
-      - reference/api/agents.md
-      - reference/api/models.md
-      - reference/api/training.md
-      - reference/api/evaluation.md
-      - reference/api/registry.md
-      - reference/api/sweep.md
-      - reference/api/report.md
-      - reference/api/scene.md
-      - reference/api/backends.md
-      - reference/api/analysis.md
-      - reference/api/sb3.md
+      - scenerep.envs: reference/api/envs.md
+      - scenerep.agents: reference/api/agents.md
+      - scenerep.models: reference/api/models.md
+      - scenerep.training: reference/api/training.md
+      - scenerep.evaluation, runs, collect: reference/api/evaluation.md
+      - scenerep.registry, config: reference/api/registry.md
+      - scenerep.sweep (scenerep sweep): reference/api/sweep.md
+      - scenerep.analysis.report (scenerep report): reference/api/report.md
+      - scenerep.scene: reference/api/scene.md
+      - scenerep.backends: reference/api/backends.md
+      - scenerep.analysis: reference/api/analysis.md
+      - scenerep.sb3: reference/api/sb3.md
+  - Design notes: design.md
+  - Experiments:
+      - experiments/index.md
+      - The entropy temperature: experiments/temperature.md
+      - Full runs on left_turn: experiments/left-turn.md
+      - The SLT setting: experiments/slt.md
+      - Full runs on roundabout_a: experiments/roundabout-a.md
+      - Calibration (rule-based drivers): experiments/calibration.md
+      - A longer SMARTS training run: experiments/smarts-training.md
+      - Learning happens (the small task): experiments/learning-test.md
+      - Speed: experiments/speed.md
+  - Reproducing the paper:
+      - reproducing.md
+      - Current results: results.md
