@@ -72,8 +72,10 @@ def _sb3_script_parser() -> argparse.ArgumentParser:
     return captured[0]
 
 
-def sections() -> list[Section]:
-    """Every settings dataclass, in the page's order."""
+def sections(sb3_optional: bool = False) -> list[Section]:
+    """Every settings dataclass, in the page's order. `SB3Config` needs Stable-Baselines3
+    (the [bench] extra, which make install installs): without it the page is not built,
+    unless `sb3_optional` (the tests) leaves that class out."""
     from scenerep.agents.dt import DTConfig
     from scenerep.agents.ppo import PPOConfig
     from scenerep.agents.sac import SACConfig
@@ -97,16 +99,18 @@ def sections() -> list[Section]:
     ]
     try:
         from scenerep.sb3 import SB3Config
-    except ImportError as exc:  # the [bench] extra: make install installs it
+    except ImportError as exc:
+        if sb3_optional:
+            return out
         raise SystemExit(f"the configuration reference documents SB3Config: install the [bench] extra ({exc})")
     out.append(Section(SB3Config, "`agent` in the config.json of a `scripts/train_sb3.py` run",
                        (("scripts/train_sb3.py", _sb3_script_parser()),)))
     return out
 
 
-def config_classes() -> list[type]:
+def config_classes(sb3_optional: bool = False) -> list[type]:
     """The settings dataclasses the page documents."""
-    return [s.cls for s in sections()]
+    return [s.cls for s in sections(sb3_optional)]
 
 
 # ---------------------------------------------------------------------- formatting
@@ -206,7 +210,7 @@ def _backend_options() -> list[str]:
     return lines
 
 
-def config_reference_markdown() -> str:
+def config_reference_markdown(sb3_optional: bool = False) -> str:
     """The whole page."""
     from scenerep.registry import CONFIG_CLASSES
 
@@ -227,7 +231,7 @@ def config_reference_markdown() -> str:
         "lists the same options with every agent's default.",
         "",
     ]
-    for section in sections():
+    for section in sections(sb3_optional):
         cls = section.cls
         lines += [f"## {cls.__name__}", "", f"`{cls.__module__}.{cls.__name__}`: {_class_doc(cls)}", "",
                   f"Where: {section.where}."]
