@@ -2,7 +2,7 @@
 
 Sets class attributes of `GapAcceptanceDriver` for this process only (the code's defaults
 are unchanged) and prints success / collision / timeout % over the first EPISODES train
-episodes, e.g. the README's narrower margins at 1.6x flows with 12 neighbours:
+episodes, e.g. the narrower margins of docs/experiments/calibration.md at 1.6x flows with 12 neighbours:
 
     .venv/bin/python scripts/careful_margin_probe.py left_turn 1.6 12 20 \\
         "SPEED_MULTS=(0.9,1.0,1.1)" "SPEED_CLEARANCE=0.15"

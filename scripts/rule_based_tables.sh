@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The rule-based calibration tables of the README: rdm and careful, 50 test episodes on
+# The rule-based calibration tables of docs/experiments/calibration.md: rdm and careful, 50 test episodes on
 # each paper scenario (highway backend). Writes $OUT/<agent>/<scenario>/ (default
 # results/rule_based). AGENTS="rdm" (or "careful") runs one agent, e.g. two such runs side
 # by side on 2 cores; SCENARIOS picks scenarios; ARGS passes traffic options to evaluate:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The RDM table of the README on the SMARTS backend: 50 test episodes per paper scenario.
+# The RDM table of docs/experiments/calibration.md on the SMARTS backend: 50 test episodes per paper scenario.
 # Writes results/rule_based_smarts/rdm/<scenario>/ (eval.json, episodes.csv). Scenarios may
 # be given as arguments (default: all five).
 set -euo pipefail

@@ -103,10 +103,12 @@ def test_the_results_page_is_the_readme_block():
     assert "](results/" not in page  # links outside the manual would fail mkdocs --strict
 
 
-def test_doc_pages_named_by_the_readme_and_the_sources_exist():
+def test_doc_pages_named_by_the_readme_sources_scripts_and_specs_exist():
     named = set(re.findall(r"\]\((docs/[\w/.-]+?\.(?:md|png))(?:#[\w-]+)?\)", (ROOT / "README.md").read_text()))
-    for path in (ROOT / "src").rglob("*.py"):
-        named |= set(re.findall(r"\bdocs/[\w/.-]+?\.md\b", path.read_text()))
+    for folder in ("src", "scripts", "experiments"):
+        for path in (ROOT / folder).rglob("*"):
+            if path.suffix in (".py", ".sh", ".toml"):
+                named |= set(re.findall(r"\bdocs/[\w/.-]+?\.md\b", path.read_text()))
     assert named, "expected the README to link into docs/"
     missing = sorted(p for p in named if not (ROOT / p).is_file())
     assert not missing, f"named but missing: {missing}"

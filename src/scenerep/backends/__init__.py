@@ -29,7 +29,7 @@ def make_backend(name: str, scenario: ScenarioSpec, split: str, drivers: dict | 
         except ImportError as exc:
             raise ValueError(
                 "backend 'smarts' is not available here: install the extra with "
-                "`pip install -e .[smarts]` (see the README)"
+                "`pip install -e .[smarts]` (see docs/guide/smarts.md)"
             ) from exc
         _check_options(SmartsBackend, name, kwargs)
         return SmartsBackend(scenario, split, **kwargs)
