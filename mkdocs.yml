@@ -39,6 +39,7 @@ plugins:
       scripts:
         - docs/gen_config_reference.py
         - docs/gen_results_page.py
+        - docs/gen_cli_reference.py
   - mkdocstrings:
       default_handler: python
       handlers:
@@ -73,6 +74,7 @@ nav:
       - Stable-Baselines3: guide/sb3.md
       - Package layout: guide/layout.md
   - Configuration reference: reference/config.md
+  - Command-line reference: reference/cli.md
   - API reference:
       - scenerep.envs: reference/api/envs.md
       - scenerep.agents: reference/api/agents.md

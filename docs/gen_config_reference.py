@@ -115,7 +115,12 @@ def config_classes(sb3_optional: bool = False) -> list[type]:
 
 # ---------------------------------------------------------------------- formatting
 def _cell(text: str) -> str:
-    return " ".join(str(text).split()).replace("|", "\\|")
+    """Text for a Markdown table cell: one line, `|` escaped, and outside code spans `<` /
+    `>` as entities (`trials/<trial>` would otherwise be read as an HTML tag) and `*`
+    escaped (not emphasis)."""
+    parts = " ".join(str(text).split()).replace("|", "\\|").split("`")
+    return "`".join(p if i % 2 else p.replace("<", "&lt;").replace(">", "&gt;").replace("*", "\\*")
+                    for i, p in enumerate(parts))
 
 
 def _type(hint: Any) -> str:

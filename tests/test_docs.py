@@ -1,7 +1,7 @@
 """The manual stays true to the code: every field of every settings dataclass has a
 docstring (it is the field's --help text and its description on the configuration
-reference page), the generated reference has a row for every field, and the doc pages
-the README and the sources name exist. Needs no MkDocs: it imports the page generators
+reference page), the generated references have a row for every field and every command
+option, and the doc pages the README, the sources and the scripts name exist. Needs no MkDocs: it imports the page generators
 under docs/ (`make docs` builds the site itself, with --strict)."""
 
 from __future__ import annotations
@@ -82,17 +82,32 @@ def test_the_reference_has_a_row_for_every_field(gen, classes):
         rows = [line for line in sections[cls.__name__].splitlines() if line.startswith("| `")]
         assert [row.split("|")[1].strip() for row in rows] == [f"`{f.name}`" for f in dataclasses.fields(cls)]
         for row, f in zip(rows, dataclasses.fields(cls)):
-            assert " ".join(field_docs(cls)[f.name].split()).replace("|", "\\|") in row, (cls.__name__, f.name)
+            assert gen._cell(field_docs(cls)[f.name]) in row, (cls.__name__, f.name)
 
 
 def test_the_reference_names_the_cli_flags_and_ranges(gen):
     page = gen.config_reference_markdown(sb3_optional=True)
     lr = next(line for line in page.splitlines() if line.startswith("| `lr` |"))  # SACConfig's, the first
-    assert "`scenerep train --lr`" in lr and "> 0" in lr and "`0.0001`" in lr
+    assert "`scenerep train --lr`" in lr and "&gt; 0" in lr and "`0.0001`" in lr  # "> 0", as an entity
     augment = next(line for line in page.splitlines() if line.startswith("| `augment` |"))
     assert "--no-augment" in augment and "drq `false`" in augment  # a preset's own default
     gamma = next(line for line in page.splitlines() if line.startswith("| `gamma` |"))
     assert "in [0, 1]" in gamma
+
+
+def test_the_cli_reference_has_every_command_and_option():
+    import argparse
+
+    from scenerep.cli import build_parser
+
+    page = _load("gen_cli_reference").cli_reference_markdown()
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, parser in sub.choices.items():
+        assert f"## scenerep {name}\n" in page
+        for action in parser._actions:
+            for flag in action.option_strings:
+                if flag not in ("-h", "--help"):
+                    assert f"<code>{flag}" in page or f" / {flag}" in page, (name, flag)
 
 
 def test_the_results_page_is_the_readme_block():
