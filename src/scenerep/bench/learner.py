@@ -190,6 +190,7 @@ def bench_learner(
     seed: int = 0,
     threads: int | None = None,
     device: str = "cpu",
+    compile: bool = False,
 ) -> dict[str, Any]:
     """Time one full update (SAC + SLT) and one plain MLP-SAC update at the same batch size.
 
@@ -199,13 +200,14 @@ def bench_learner(
     agent steps at one update per step, or per `update_every` steps) and the config used.
     Times are medians of wall time, the two updates interleaved so both see the same load
     on a shared machine; on CUDA each is synchronised. `threads` sets torch's intra-op
-    threads for this call only (restored after).
+    threads for this call only (restored after); `compile` times the agent with
+    `train --compile`'s compiled encoders (compiled during the warm-up updates).
     """
     if threads is not None:
         previous = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
-            return bench_learner(json_path, iters, warmup, config, preset, fill, seed, device=device)
+            return bench_learner(json_path, iters, warmup, config, preset, fill, seed, device=device, compile=compile)
         finally:
             torch.set_num_threads(previous)
     dev = check_device(device)
@@ -216,6 +218,8 @@ def bench_learner(
                           device=dev)
     fill_replay(buffer, rng, min(fill, cfg.buffer_size - 2), state_cfg=state_cfg)
     agent = build_agent(preset, observation_space(state_cfg), cfg, str(dev), seed=seed)
+    if compile:
+        agent.compile_encoders()
     batch_rows = cfg.batch_size * (cfg.update_every if cfg.update_every_mode == "batch" else 1)
 
     n = iters + warmup
@@ -255,6 +259,7 @@ def bench_learner(
         "device": str(dev),
         "update_every": cfg.update_every,
         "update_every_mode": cfg.update_every_mode,
+        "compiled": compile,
         "replay_bytes_per_transition": buffer.bytes_per_transition,
         "sample_ms": round(sample_ms, 3),
         "threads": torch.get_num_threads(),
@@ -267,7 +272,7 @@ def bench_learner(
              if cfg.update_every > 1 else "")
     print(
         f"full update ({preset}, batch {batch_rows}, T_f {cfg.slt_horizon}, width {cfg.width}, "
-        f"bf16 {cfg.bf16_autocast}, {dev}): {full_ms:.1f} ms{every} | MLP SAC 256x256: {mlp_ms:.2f} ms | "
+        f"bf16 {cfg.bf16_autocast}, {dev}{', compiled' if compile else ''}): {full_ms:.1f} ms{every} | MLP SAC 256x256: {mlp_ms:.2f} ms | "
         f"ratio {per_step_ms / mlp_ms:.2f} | {per_step_ms * 100_000 / 60_000:.0f} min of updates per 100k steps | "
         f"replay {buffer.bytes_per_transition} B/transition | sample {sample_ms:.2f} ms | "
         f"threads {torch.get_num_threads()}"

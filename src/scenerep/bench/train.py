@@ -44,7 +44,8 @@ def _env_alone(scenario: str, frame_skip: int, steps: int, seed: int) -> float:
 
 
 def _ours(agent: str, scenario: str, frame_skip: int, steps: int, warmup: int, batch_size: int, threads: int,
-          seed: int, device: str, update_every: int = 1, update_every_mode: str = "batch") -> float:
+          seed: int, device: str, update_every: int = 1, update_every_mode: str = "batch",
+          compile: bool = False) -> float:
     log_every = max(min(100, steps // 4), 1)
     settings: dict[str, Any] = {}
     if agent != "ppo":
@@ -53,7 +54,8 @@ def _ours(agent: str, scenario: str, frame_skip: int, steps: int, warmup: int, b
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         cfg = TrainConfig(agent=agent, scenario=scenario, steps=warmup + steps, seed=seed, frame_skip=frame_skip,
-                          threads=threads, log_every=log_every, checkpoint_every=10**6, device=device)
+                          threads=threads, log_every=log_every, checkpoint_every=10**6, device=device,
+                          compile=compile and agent != "ppo")
         make_trainer(cfg, default_config(agent, **settings), run, progress=False).train()
         with open(run / "progress.csv", newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["step"]) > warmup + log_every]
@@ -80,10 +82,12 @@ def _sb3(scenario: str, frame_skip: int, steps: int, warmup: int, batch_size: in
 def bench_train(agents: list[str], scenario: str = "left_turn", steps: int = 1000, warmup: int = 500,
                 frame_skip: int = 3, batch_size: int = 32, threads: int = 1, seed: int = 0,
                 device: str = "cpu", sb3: bool = True, update_every: int = 1,
-                update_every_mode: str = "batch") -> dict[str, Any]:
+                update_every_mode: str = "batch", compile: bool = False) -> dict[str, Any]:
     """Steps/s of the env alone, of SB3's SAC and of each agent in `agents`, and each
     agent's ratio to SB3 SAC; printed as a table and returned. `update_every` K > 1
-    times our off-policy agents with that speed option (SB3 stays at one update per step)."""
+    times our off-policy agents with that speed option (SB3 stays at one update per step);
+    `compile` trains them with `train --compile` (compilation happens at the first update,
+    in the first progress row after the warm-up, which is never timed)."""
     for a in agents:
         if a not in LEARNED or a == "dt":
             raise ValueError(f"bench train: {a!r} is not an online learned agent; valid: "
@@ -95,7 +99,8 @@ def bench_train(agents: list[str], scenario: str = "left_turn", steps: int = 100
     try:
         result: dict[str, Any] = {"scenario": scenario, "frame_skip": frame_skip, "steps": steps, "warmup": warmup,
                                   "batch_size": batch_size, "threads": torch.get_num_threads(), "device": device,
-                                  "update_every": update_every, "update_every_mode": update_every_mode}
+                                  "update_every": update_every, "update_every_mode": update_every_mode,
+                                  "compiled": compile}
         result["env_alone_steps_per_s"] = _env_alone(scenario, frame_skip, steps, seed)
         if sb3:
             collect, learn = _sb3(scenario, frame_skip, steps, warmup, batch_size, seed, device)
@@ -103,7 +108,7 @@ def bench_train(agents: list[str], scenario: str = "left_turn", steps: int = 100
         result["agents"] = {}
         for a in agents:
             sps = _ours(a, scenario, frame_skip, steps, warmup, batch_size, threads, seed, device, update_every,
-                        update_every_mode)
+                        update_every_mode, compile)
             row = {"steps_per_s": sps}
             if sb3:
                 row["ratio_to_sb3_sac"] = sps / result["sb3_sac_steps_per_s"]
@@ -118,7 +123,8 @@ def format_table(result: dict[str, Any]) -> str:
     lines = [f"bench train: {result['scenario']}, frame skip {result['frame_skip']}, batch {result['batch_size']}, "
              f"{result['threads']} thread(s), {result['steps']} steps after {result['warmup']} warm-up steps"
              + (f", ours updating every {result['update_every']} steps ({result['update_every_mode']})"
-                if result.get("update_every", 1) > 1 else ""),
+                if result.get("update_every", 1) > 1 else "")
+             + (", ours compiled" if result.get("compiled") else ""),
              f"{'what':<28}{'steps/s':>10}{'x SB3 SAC':>12}",
              f"{'env alone':<28}{result['env_alone_steps_per_s']:>10.1f}"]
     if "sb3_sac_steps_per_s" in result:

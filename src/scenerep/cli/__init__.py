@@ -109,7 +109,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         result = bench_train(args.agent or ["scenerep", "mst"], scenarios[0], steps=args.steps or 1000,
                              warmup=args.warmup_steps, frame_skip=args.frame_skip or 3, batch_size=args.batch_size,
                              threads=args.threads, device=args.device, sb3=not args.no_sb3,
-                             update_every=args.update_every, update_every_mode=args.update_every_mode)
+                             update_every=args.update_every, update_every_mode=args.update_every_mode,
+                             compile=args.compile)
     else:
         from scenerep.agents.sac import SACConfig
         from scenerep.bench.baselines import bench_baselines
@@ -117,7 +118,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         cfg = SACConfig(batch_size=args.batch_size, update_every=args.update_every,
                         update_every_mode=args.update_every_mode)
-        result = bench_learner(config=cfg, threads=args.threads, device=args.device)
+        result = bench_learner(config=cfg, threads=args.threads, device=args.device, compile=args.compile)
         if not args.scenerep_only:
             print()
             result = {"scenerep": result, "baselines": bench_baselines(threads=args.threads, device=args.device)}
@@ -308,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--update-every", type=positive_int, default=1,
                    help="`bench learner` (its scenerep row) and `bench train`: the speed option K of "
                         "`train --update-every` (default 1: one update per step)")
+    b.add_argument("--compile", action="store_true",
+                   help="`bench learner` (its scenerep row) and `bench train`: time our agents with "
+                        "`train --compile`'s compiled encoders (minutes of compilation first, not timed)")
     b.add_argument("--update-every-mode", default="batch", choices=UPDATE_EVERY_MODES,
                    help="with --update-every K > 1: one update on a K-times batch, or K updates")
     b.add_argument("--no-sb3", action="store_true", help="`bench train`: skip Stable-Baselines3 (not installed)")
