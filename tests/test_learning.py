@@ -1,7 +1,7 @@
 """Learning actually happens: on the `overtake` task (a straight 2-lane road with a slow car
 ahead, the paper's observation, action and sparse reward), every preset's deterministic
 policy beats a uniformly random policy by a set margin after a short training; with
-learning disabled (lr = 0) the same procedure must not. Slow: run with `make test-slow`."""
+learning disabled (a warm-up over every step) the same procedure must not. Slow: run with `make test-slow`."""
 
 from __future__ import annotations
 
@@ -136,3 +136,11 @@ def test_negative_control_without_learning_fails_the_margin(tmp_path, random_suc
     tested policy is the initial network, and the margin must not be met."""
     success = _trained_success(tmp_path, "scenerep", overrides={"warmup_steps": STEPS})
     assert success < random_success + MARGIN, (success, random_success)
+
+
+@pytest.mark.parametrize("mode", ["batch", "gradient_steps"])
+def test_update_every_option_learns(tmp_path, random_success, mode):
+    """The speed option `--update-every 4`: every 4th step one update on a 4-times batch
+    (a quarter of the updates), or 4 updates in a row; the same margin on the same task."""
+    success = _trained_success(tmp_path, "mst", overrides={"update_every": 4, "update_every_mode": mode})
+    assert success >= random_success + MARGIN, (mode, success, random_success)
