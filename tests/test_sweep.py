@@ -121,7 +121,7 @@ def test_killed_sweep_resumes_unfinished_trials_and_skips_finished(tmp_path):
     finished_rows = _rows(finished / "run")
     time.sleep(1)  # let the killed processes' file handles go
 
-    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)  # generous: a loaded machine once took 300 s
     assert again.returncode == 0, again.stdout + again.stderr
     assert f"[{finished.name}] done already: skipped" in again.stdout
     assert ((finished / "DONE").read_text(), (finished / "DONE").stat().st_mtime_ns) == before
