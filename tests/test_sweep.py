@@ -121,7 +121,8 @@ def test_killed_sweep_resumes_unfinished_trials_and_skips_finished(tmp_path):
     finished_rows = _rows(finished / "run")
     time.sleep(1)  # let the killed processes' file handles go
 
-    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)  # generous: a loaded machine once took 300 s
+    # Generous: on a machine loaded by a training run, the resumed sweep once took over 300 s.
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert again.returncode == 0, again.stdout + again.stderr
     assert f"[{finished.name}] done already: skipped" in again.stdout
     assert ((finished / "DONE").read_text(), (finished / "DONE").stat().st_mtime_ns) == before
