@@ -61,12 +61,21 @@ def test_splits_never_share_seeds():
         spec.episode_seed("val", 0)
 
 
-def test_render_rgb_array():
+def test_render_rgb_array_is_the_scene_renderers_frame():
+    """`render()` draws with the project's scene renderer: a frame of its size on its
+    static road layer; the frame changes as the traffic moves; without reset it refuses."""
     env = ScenarioEnv("roundabout_a", render_mode="rgb_array")
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.render()
     env.reset(seed=0)
-    frame = env.render()
-    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
-    assert frame.std() > 0  # something is drawn
+    first = env.render()
+    assert first.dtype == np.uint8 and first.ndim == 3 and first.shape[2] == 3
+    assert first.shape[:2] == env._renderer.shape and first.std() > 0
+    for _ in range(5):
+        env.step(np.array([1.0, 0.0], np.float32))
+    later = env.render()
+    assert later.shape == first.shape and not np.array_equal(later, first)
+    assert ScenarioEnv("roundabout_a").render() is None  # no render_mode: nothing drawn
 
 
 def test_vector_env():

@@ -22,6 +22,7 @@ from scenerep.envs.action import action_space, decode_action
 from scenerep.scenarios.catalog import get_scenario
 from scenerep.scene.outcome import Outcome, OutcomeJudge, reward
 from scenerep.scene.raster import CHANNELS, BevRasterizer, RasterConfig
+from scenerep.scene.render import SceneRenderer, routes_world
 from scenerep.scene.spaces import BEV, CANDIDATE_ROUTES, ROUTE_MASK, StateConfig, observation_space
 from scenerep.scene.state import SceneStateBuilder, from_ego_frame
 
@@ -86,6 +87,8 @@ class ScenarioEnv(gym.Env):
         self.episode_index = -1
         self._obs: dict[str, np.ndarray] | None = None
         self._done = True
+        self._outcome: Outcome | None = None
+        self._renderer: SceneRenderer | None = None
         self._ego_lane: tuple[str, float] | None = None
         self._ego_speed = 0.0
         self.episode_seed = -1
@@ -125,6 +128,7 @@ class ScenarioEnv(gym.Env):
         self._ego_lane = self.backend.ego_lane()
         self.sim_steps = 0
         self._done = False
+        self._outcome = None
         self._frames.clear()
         self._obs = self._observe()
         return self._obs, self._info(None)
@@ -157,14 +161,28 @@ class ScenarioEnv(gym.Env):
         if outcome is not Outcome.SIM_ERROR:
             self._obs = self._observe()
         self._done = outcome is not None
+        self._outcome = outcome
         terminated = bool(outcome is not None and outcome.terminated)
         truncated = bool(outcome is not None and outcome.truncated)
         return self._obs, reward(outcome), terminated, truncated, self._info(outcome)
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
+        """With `render_mode="rgb_array"`, the current state as `evaluate --render` draws it
+        (`scene.render.SceneRenderer`, the same for every backend): the whole map, every
+        vehicle, the ego's candidate routes, a caption and, at the end, the outcome."""
         if self.render_mode != "rgb_array":
             return None
-        return self.backend.render()
+        if self._obs is None:
+            raise RuntimeError("render() before reset(): there is no state to draw yet")
+        graph = self.backend.lane_graph
+        if self._renderer is None or self._renderer.graph is not graph:
+            self._renderer = SceneRenderer(graph, self.backend.mission)
+        info = self._info(self._outcome)
+        caption = [f"{self.spec_.name} / {self.split} / episode {self.episode_index}",
+                   f"t {info['time_s']:.1f} s   speed {info['ego_speed']:.1f} m/s"]
+        outcome = self._outcome.value if self._outcome is not None else None
+        return self._renderer.frame(self.builder.current_vehicles(), routes_world(self._obs, info["ego_pose"]),
+                                    caption, outcome)
 
     def close(self) -> None:
         self.backend.close()
