@@ -22,7 +22,7 @@ from scenerep.agents.sac import SACConfig
 from scenerep.cli import main
 from scenerep.registry import CONFIG_CLASSES, make_trainer
 from scenerep.runs import read_run_config
-from scenerep.training.config import TrainConfig
+from scenerep.training.config import SB3_AGENT, TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 60
@@ -222,6 +222,8 @@ def test_broken_json_names_the_file_and_line(command, run, tmp_path, capsys):
 def test_committed_runs_still_load(config):
     """The README's runs under results/ (saved by older code, some lacking newer keys)."""
     raw, train, agent = read_run_config(config.parent, "missing")
+    if train.agent == SB3_AGENT:  # its `agent` section is SB3Config's, checked by `scenerep.sb3`
+        agent = pytest.importorskip("scenerep.sb3").SB3Config.from_dict(agent, str(config), "agent")
     assert train.agent == raw["train"]["agent"] and type(agent).from_dict(agent.to_dict()) == agent
 
 
