@@ -143,11 +143,10 @@ class TemporalAttention(nn.Module):
         u_SXF = torch.bmm(w_SUX.transpose(1, 2), x_STF)  # (w_h X)_t for every head: [S, T, H*F] in memory
         out_ND = torch.mm(u_SXF.view(S * T, H * Fi), b_GD)
         # MaxPool over valid steps only; the output bias is constant over steps, so it is
-        # added after pooling (same result, one pass less over [S, T, D]). `max`, not
-        # `amax`: its backward scatters into the chosen step where amax's spreads over
-        # ties in several passes over [S, T, D] (measured 1.14x on the encoder's forward +
-        # backward at 96 rows; folding the mask into the projection gained nothing more).
-        pooled_SD = (out_ND.view(S, T, -1) + mask_ST1.to(out_ND.dtype)).max(1).values + bias_D
+        # added after pooling (same result, one pass less over [S, T, D]). (`max(1).values`
+        # has a cheaper backward, 1.03-1.14x on the encoder, but it moves the seeded
+        # numerics enough to flip a learning test by one episode: not kept.)
+        pooled_SD = (out_ND.view(S, T, -1) + mask_ST1.to(out_ND.dtype)).amax(1) + bias_D
         pooled_SD = pooled_SD * any_S[:, None].to(pooled_SD.dtype)
         weights = w_SUX.view(S, T, T, H).permute(0, 3, 2, 1) if need_weights else None  # [S, H, Tq, Tk]
         return pooled_SD, weights
