@@ -13,21 +13,10 @@ import html
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-SRC = ROOT / "src"
-if str(SRC) not in sys.path:  # document this checkout's code, whatever else is installed
-    sys.path.insert(0, str(SRC))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # gen_pages, beside this file
+from gen_pages import emit, markdown_cell as _cell  # (importing it puts src/ on the path)
 
 PAGE = "reference/cli.md"
-
-
-def _cell(text: str) -> str:
-    """Text for a Markdown table cell: one line, `|` escaped, and outside code spans `<` /
-    `>` as entities (`trials/<trial>` would otherwise be read as an HTML tag) and `*`
-    escaped (not emphasis)."""
-    parts = " ".join(str(text).split()).replace("|", "\\|").split("`")
-    return "`".join(p if i % 2 else p.replace("<", "&lt;").replace(">", "&gt;").replace("*", "\\*")
-                    for i, p in enumerate(parts))
 
 
 def _subcommands(parser: argparse.ArgumentParser) -> list[tuple[str, str, argparse.ArgumentParser]]:
@@ -107,15 +96,4 @@ def cli_reference_markdown() -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    import mkdocs_gen_files
-
-    with mkdocs_gen_files.open(PAGE, "w") as f:
-        f.write(cli_reference_markdown())
-    mkdocs_gen_files.set_edit_path(PAGE, "gen_cli_reference.py")
-
-
-if __name__ == "<run_path>":  # run by mkdocs-gen-files during `mkdocs build`
-    main()
-elif __name__ == "__main__":
-    print(cli_reference_markdown())
+emit(__name__, PAGE, cli_reference_markdown, "gen_cli_reference.py")

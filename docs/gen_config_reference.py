@@ -22,10 +22,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
-SRC = ROOT / "src"
-if str(SRC) not in sys.path:  # document this checkout's code, whatever else is installed
-    sys.path.insert(0, str(SRC))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # gen_pages, beside this file
+from gen_pages import ROOT, emit, markdown_cell as _cell  # (importing it puts src/ on the path)
 
 PAGE = "reference/config.md"
 
@@ -114,15 +112,6 @@ def config_classes(sb3_optional: bool = False) -> list[type]:
 
 
 # ---------------------------------------------------------------------- formatting
-def _cell(text: str) -> str:
-    """Text for a Markdown table cell: one line, `|` escaped, and outside code spans `<` /
-    `>` as entities (`trials/<trial>` would otherwise be read as an HTML tag) and `*`
-    escaped (not emphasis)."""
-    parts = " ".join(str(text).split()).replace("|", "\\|").split("`")
-    return "`".join(p if i % 2 else p.replace("<", "&lt;").replace(">", "&gt;").replace("*", "\\*")
-                    for i, p in enumerate(parts))
-
-
 def _type(hint: Any) -> str:
     origin = typing.get_origin(hint)
     if origin is tuple:
@@ -252,15 +241,4 @@ def config_reference_markdown(sb3_optional: bool = False) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    import mkdocs_gen_files
-
-    with mkdocs_gen_files.open(PAGE, "w") as f:
-        f.write(config_reference_markdown())
-    mkdocs_gen_files.set_edit_path(PAGE, "gen_config_reference.py")
-
-
-if __name__ == "<run_path>":  # run by mkdocs-gen-files during `mkdocs build`
-    main()
-elif __name__ == "__main__":
-    print(config_reference_markdown())
+emit(__name__, PAGE, config_reference_markdown, "gen_config_reference.py")

@@ -10,10 +10,8 @@ import re
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-SRC = ROOT / "src"
-if str(SRC) not in sys.path:
-    sys.path.insert(0, str(SRC))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # gen_pages, beside this file
+from gen_pages import ROOT, emit  # (importing it puts src/ on the path)
 
 PAGE = "results.md"
 
@@ -42,15 +40,4 @@ def results_markdown(readme: str) -> str:
     ])
 
 
-def main() -> None:
-    import mkdocs_gen_files
-
-    with mkdocs_gen_files.open(PAGE, "w") as f:
-        f.write(results_markdown((ROOT / "README.md").read_text()))
-    mkdocs_gen_files.set_edit_path(PAGE, "../README.md")
-
-
-if __name__ == "<run_path>":  # run by mkdocs-gen-files during `mkdocs build`
-    main()
-elif __name__ == "__main__":
-    print(results_markdown((ROOT / "README.md").read_text()))
+emit(__name__, PAGE, lambda: results_markdown((ROOT / "README.md").read_text()), "../README.md")
