@@ -98,6 +98,7 @@ nav:
       - Why double_merge is never solved: experiments/double-merge.md
       - Calibration (rule-based drivers): experiments/calibration.md
       - A longer SMARTS training run: experiments/smarts-training.md
+      - SMARTS traffic that does not yield: experiments/smarts-traffic.md
       - Learning happens (the small task): experiments/learning-test.md
       - Speed: experiments/speed.md
   - Reproducing the paper:

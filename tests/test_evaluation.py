@@ -51,6 +51,32 @@ def test_same_episodes_for_every_agent(tmp_path):
     assert n == {"rdm": 5, "careful": 12}
 
 
+def test_random_driver_is_uniform_and_seeded_per_episode(tmp_path):
+    """`random`: actions fill [-1, 1]^2; an episode's draws depend on the seed and the episode,
+    not on which episodes ran before it."""
+    import numpy as np
+
+    from scenerep.agents.rule_based import RandomDriver
+
+    def actions(driver, episode_seed, n=200):
+        driver.reset()
+        return np.stack([driver.act({}, {"episode_seed": episode_seed}) for _ in range(n)])
+
+    a = RandomDriver(0)
+    first, second = actions(a, 5), actions(a, 7)
+    assert first.shape == (200, 2) and first.dtype == np.float32
+    assert first.min() >= -1.0 and first.max() <= 1.0 and first.min() < -0.9 and first.max() > 0.9
+    assert np.array_equal(actions(RandomDriver(0), 7), second)  # same episode, fresh driver
+    assert not np.array_equal(first, second)
+    assert not np.array_equal(actions(RandomDriver(1), 5), first)  # the seed matters
+
+    for run in ("a", "b"):
+        assert main(["evaluate", "--agent", "random", "--scenario", "overtake", "--episodes", "2",
+                     "--out", str(tmp_path / run)]) == 0
+    rows = [list(csv.DictReader(open(tmp_path / r / "episodes.csv"))) for r in ("a", "b")]
+    assert [(r["outcome"], r["steps"]) for r in rows[0]] == [(r["outcome"], r["steps"]) for r in rows[1]]
+
+
 def test_wilson_interval_known_values():
     lo, hi = wilson_interval(47, 50)  # 94%
     assert lo == pytest.approx(0.8378, abs=1e-3) and hi == pytest.approx(0.9794, abs=1e-3)

@@ -286,3 +286,20 @@ def test_traffic_cleared_at_entry_is_gone_from_smarts_physics_too():
     finally:
         b.close()
     assert sumo_children() == []
+
+
+def test_traffic_ignores_junction_foes_with_its_foe_probability():
+    """Every traffic vType carries jmIgnoreJunctionFoeProb = its jmIgnoreFoeProb: without it
+    SUMO traffic with right of way brakes for any ego already in the junction."""
+    import xml.etree.ElementTree as ET
+
+    from scenerep.backends.smarts import scenarios
+
+    root = scenarios.ensure_built(get_scenario("left_turn"))
+    files = sorted((root / "build" / "traffic").glob("*.rou.xml"))
+    assert files, "no route files built"
+    vtypes = [v for f in files for v in ET.parse(f).getroot().iter("vType")]
+    assert vtypes
+    probs = [float(v.get("jmIgnoreJunctionFoeProb")) for v in vtypes]
+    assert probs == [float(v.get("jmIgnoreFoeProb")) for v in vtypes]
+    assert 0.0 <= min(probs) < max(probs) <= 1.0

@@ -314,15 +314,15 @@ def evaluate_rule_based(agent: str, scenario: str = "left_turn", *, backend: str
                         episodes: int = 50, seed: int = 0, out_dir: Path | None = None, render: int = 0,
                         frame_skip: int = 1, backend_kwargs: dict | None = None, n_neighbours: int | None = None,
                         progress: bool = True, overwrite: bool = True) -> dict[str, Any]:
-    """Evaluate rule-based driver `agent` (rdm, careful); it observes `n_neighbours`
-    neighbours (default: the driver's own, `RULE_BASED_NEIGHBOURS`)."""
+    """Evaluate rule-based driver `agent` (random, rdm, careful); it observes `n_neighbours`
+    neighbours (default: the driver's own, `RULE_BASED_NEIGHBOURS`). `seed` seeds `random`."""
     env_kwargs: dict[str, Any] = {"frame_skip": frame_skip, "backend_kwargs": dict(backend_kwargs or {})}
     n = n_neighbours if n_neighbours is not None else RULE_BASED_NEIGHBOURS.get(agent)
     if n is not None:
         env_kwargs["state"] = {"n_neighbours": n}
 
     def make_policy(env: ScenarioEnv) -> Policy:
-        return make_rule_based(agent, env)
+        return make_rule_based(agent, env, seed)
 
     return evaluate(make_policy, scenario, split, episodes, seed, out_dir, backend, render, agent, env_kwargs,
                     progress, overwrite=overwrite)

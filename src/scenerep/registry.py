@@ -18,7 +18,7 @@ from scenerep.agents.common import seeded_init
 from scenerep.agents.drq import DrQAgent
 from scenerep.agents.dt import DTAgent, DTConfig
 from scenerep.agents.ppo import PPOAgent, PPOConfig
-from scenerep.agents.rule_based import CAREFUL, RDM, GapAcceptanceDriver, RuleBasedDriver
+from scenerep.agents.rule_based import CAREFUL, RDM, DriverSettings, GapAcceptanceDriver, RandomDriver, RuleBasedDriver
 from scenerep.agents.sac import SACAgent, SACConfig
 from scenerep.models.cnn import ConvEncoder
 from scenerep.models.mst import MultiStageTransformer
@@ -57,11 +57,12 @@ PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
     "scenerep-authors": dict(slt_target="momentum", slt_horizon=10, augment=False, slt_target_augment=False),
 }
 
-RULE_BASED = {"rdm": RDM, "careful": CAREFUL}
+#: Rule-based agents -> their driver settings (`random` has none: it ignores the scene).
+RULE_BASED: dict[str, DriverSettings | None] = {"random": None, "rdm": RDM, "careful": CAREFUL}
 #: Neighbours each rule-based driver observes when evaluated (None: the state's default, 5,
 #: Table II). The careful driver sees 12: with the 5 nearest it misses cars approaching
 #: behind the ones queued beside it, and collides with them (README, calibration).
-RULE_BASED_NEIGHBOURS: dict[str, int | None] = {"rdm": None, "careful": 12}
+RULE_BASED_NEIGHBOURS: dict[str, int | None] = {"random": None, "rdm": None, "careful": 12}
 #: Learned agents (trained with `scenerep train`, evaluated from a run folder): the SAC
 #: family (Scene-Rep, its ablations, SAC-LSTM, DrQ), PPO and the Decision Transformer.
 LEARNED = (*PRESETS, "ppo", "dt")
@@ -194,13 +195,16 @@ def make_trainer(cfg: TrainConfig, agent_cfg, out: Path, resume: bool = False, p
 
 
 # ---------------------------------------------------------------------- rule-based drivers
-def make_rule_based(name: str, env) -> RuleBasedDriver:
-    """A rule-based driver for `env` (it reads the env's lane graph and mission: its map)."""
+def make_rule_based(name: str, env, seed: int = 0) -> RuleBasedDriver | RandomDriver:
+    """A rule-based driver for `env` (rdm and careful read the env's lane graph and mission:
+    its map; `random` draws from generators seeded by `seed` and each episode's seed)."""
     if name not in RULE_BASED:
         raise ValueError(
             f"agent {name!r} is not rule-based; rule-based agents: {', '.join(RULE_BASED)} "
             f"(learned agents are evaluated with `--run RUN`)"
         )
+    if name == "random":
+        return RandomDriver(seed)
     inner = env.unwrapped
     cls = GapAcceptanceDriver if name == "careful" else RuleBasedDriver
     return cls(inner.backend.lane_graph, inner.backend.mission, RULE_BASED[name])

@@ -1,6 +1,8 @@
 """Rule-based drivers that output the hybrid action from the scene state.
 
-`rdm` is the paper's baseline 4: the traffic's own behaviour model (IDM car following,
+`random` draws uniform actions: the floor a scenario's difficulty is read against (a
+scenario that random driving often solves cannot separate methods). `rdm` is the paper's
+baseline 4: the traffic's own behaviour model (IDM car following,
 MOBIL-style lane choice along the route, yielding to predicted conflicts over the traffic's
 3 s look-ahead) with deterministic settings and no imperfection. `careful` is our
 scripted gap-acceptance driver, used to show the scenarios are solvable: it waits at the
@@ -9,7 +11,7 @@ their lane-graph branches, goes only if its whole path through the zone stays cl
 more clearance for fast cars and for waiting cars that may pull away), and does not stop
 inside a crossing once committed.
 
-Both read only the observation (ego-centric, so they run unchanged on every backend) plus
+`rdm` and `careful` read only the observation (ego-centric, so they run unchanged on every backend) plus
 the lane graph and mission, which any driver with a map has.
 """
 
@@ -19,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scenerep.envs.action import LANE_KEEP, LANE_LEFT, LANE_RIGHT, V_MAX, encode_action
+from scenerep.envs.action import ACTION_DIM, LANE_KEEP, LANE_LEFT, LANE_RIGHT, V_MAX, encode_action
 from scenerep.scene.lane_graph import LaneGraph
 from scenerep.scene.spaces import CANDIDATE_ROUTES, MOTION_HISTORY, MOTION_MASK, ROUTE_MASK
 from scenerep.scene.world import Mission
@@ -58,6 +60,26 @@ CAREFUL = DriverSettings(
 )
 VEHICLE_LENGTH = 5.0
 DT_PRED = 0.25
+
+
+class RandomDriver:
+    """Uniform actions in [-1, 1]^2 every decision (target speed and lane change alike).
+
+    Each episode draws from its own generator, seeded by `seed` and the episode's seed
+    (`info["episode_seed"]`), so an episode's actions do not depend on which episodes ran
+    before it, and two backends see the same draws on the same episode."""
+
+    def __init__(self, seed: int = 0):
+        self.seed = int(seed)
+        self._rng: np.random.Generator | None = None
+
+    def reset(self) -> None:
+        self._rng = None
+
+    def act(self, obs: dict[str, np.ndarray], info: dict) -> np.ndarray:
+        if self._rng is None:
+            self._rng = np.random.default_rng([self.seed, int(info["episode_seed"])])
+        return self._rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
 
 
 def _ego_and_others(obs: dict[str, np.ndarray]) -> tuple[np.ndarray, float, list[int]]:

@@ -23,7 +23,16 @@ Traffic (paper Table I as the authors' code realises it, `paper-scenarios.md`):
   (sstudio samples them when it writes the vType), lcSpeedGain U(1, 2), lcImpatience and
   lcCooperative U(0, 1), jmIgnoreFoeProb U(0, 1) with jmIgnoreFoeSpeed 50 m/s (SUMO only
   ignores foes slower than this: without it the probability would act on standing foes
-  only), junction impatience U(0, 1).
+  only), junction impatience U(0, 1); and jmIgnoreJunctionFoeProb equal to the type's
+  jmIgnoreFoeProb (`JUNCTION_FOE_IGNORING`).
+
+Why jmIgnoreJunctionFoeProb: SUMO's jmIgnoreFoeProb acts only on the vehicle that must
+yield. A vehicle with right of way still brakes for any foe already inside the junction,
+and the ego, once it has driven in, always is such a foe. So SUMO traffic let almost any
+ego through: random actions succeeded on 80% of the left turn's test episodes (20
+episodes). The highway backend's traffic ignores a foe with the same probability in both
+cases (`backends.highway.traffic`). With the junction-foe probability set to match, random
+actions succeed on 50% (`docs/experiments/smarts-traffic.md`).
 Episode seed e of a split plays variant (e // 2) mod n of that split, with SUMO seeded from e.
 """
 
@@ -42,12 +51,15 @@ import numpy as np
 from scenerep.backends.smarts import networks
 from scenerep.scenarios.catalog import DriverDistribution, ScenarioSpec
 
-BUILD_VERSION = 1  # bump when the way a scenario is built changes
+BUILD_VERSION = 2  # bump when the way a scenario is built changes (2: jmIgnoreJunctionFoeProb)
 
 VARIANTS = {"left_turn": 20, "double_merge": 40, "roundabout": 20}
 TYPES = {"left_turn": 4, "double_merge": 6, "roundabout": 4}
 SPEED_GAIN = (1.0, 2.0)
 IGNORE_FOE_SPEED = 50.0  # m/s: foes at any speed may be ignored
+#: Whether traffic also ignores foes that are already inside a junction (the ego once it has
+#: driven in), with its jmIgnoreFoeProb: SUMO's jmIgnoreJunctionFoeProb (module doc).
+JUNCTION_FOE_IGNORING = True
 SPLIT_SEED_BASE = {"train": 10_000, "test": 20_000}
 
 
@@ -92,7 +104,7 @@ def traffic_definition(spec: ScenarioSpec, flow_scale: float = 1.0) -> dict:
             variants[variant_name(split, k)] = dict(
                 seed=seed, types=driver_types(split_spec.drivers, TYPES[fam], rng), sigma=split_spec.drivers.sigma
             )
-    return dict(rate=spec.flow_rate * flow_scale, variants=variants)
+    return dict(rate=spec.flow_rate * flow_scale, variants=variants, junction_foe_ignoring=JUNCTION_FOE_IGNORING)
 
 
 def _versions() -> dict:
@@ -137,6 +149,7 @@ def _sstudio_traffic(net: networks.NetworkDef, definition: dict, variant: dict):
                 ignore_foe_prob=round(m["ignore_foe_prob"], 4),
                 ignore_foe_speed=IGNORE_FOE_SPEED,
                 impatience=round(m["junction_impatience"], 4),
+                **({"ignore_junction_foe_prob": round(m["ignore_foe_prob"], 4)} if JUNCTION_FOE_IGNORING else {}),
             ),
         )
         actors[actor] = 1.0
