@@ -289,3 +289,12 @@ def test_readme_block_is_replaced_between_its_markers(tmp_path):
     readme.write_text("no markers\n")
     with pytest.raises(ValueError, match="no generated report block"):
         update_readme(readme, block)
+
+
+def test_compiled_and_eager_runs_are_one_method():
+    """`--compile` gives the same losses (tested in test_training), so it does not split a cell."""
+    eager = {"train": {"agent": "mst", "seed": 0, "compile": False}, "agent": {"augment": True}}
+    compiled = {"train": {"agent": "mst", "seed": 1, "compile": True}, "agent": {"augment": True}}
+    assert "compile" not in flat_settings(compiled)
+    assert {k: v for k, v in flat_settings(eager).items() if k != "seed"} == \
+        {k: v for k, v in flat_settings(compiled).items() if k != "seed"}

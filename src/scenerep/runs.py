@@ -142,7 +142,9 @@ def load_policy(run: str | Path, which: str = "best", device: str = "auto") -> P
 
 
 _LABEL_SECTIONS = ("train", "agent")
-_LABEL_SKIP = {"out", "device", "threads", "resume", "log_every", "checkpoint_every"}
+#: Not settings of the method: where a run ran and wrote, and `compile` (the same losses,
+#: compiled; tested equal to the eager ones), so compiled and eager seeds pool in one cell.
+_LABEL_SKIP = {"out", "device", "threads", "resume", "log_every", "checkpoint_every", "compile"}
 
 
 def flat_settings(config: dict) -> dict[str, object]:
