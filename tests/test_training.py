@@ -153,7 +153,7 @@ def test_cli_train_evaluate_and_errors(tmp_path, capsys):
     assert json.loads((run / "config.json").read_text())["train"]["steps"] == 80
     with pytest.raises(SystemExit):
         main(["evaluate", "--agent", "nosuch"])
-    assert "valid agents: rdm" in capsys.readouterr().err
+    assert "valid agents: random, rdm, careful" in capsys.readouterr().err
 
 
 def test_best_checkpoint_ignores_random_warm_up_episodes(tmp_path):
