@@ -18,7 +18,14 @@ from scenerep.agents.common import seeded_init
 from scenerep.agents.drq import DrQAgent
 from scenerep.agents.dt import DTAgent, DTConfig
 from scenerep.agents.ppo import PPOAgent, PPOConfig
-from scenerep.agents.rule_based import CAREFUL, RDM, DriverSettings, GapAcceptanceDriver, RandomDriver, RuleBasedDriver
+from scenerep.agents.rule_based import (
+    CAREFUL,
+    RDM,
+    DriverSettings,
+    GapAcceptanceDriver,
+    RandomDriver,
+    RuleBasedDriver,
+)
 from scenerep.agents.sac import SACAgent, SACConfig
 from scenerep.models.cnn import ConvEncoder
 from scenerep.models.mst import MultiStageTransformer

@@ -2,17 +2,17 @@
 
 `random` draws uniform actions: the floor a scenario's difficulty is read against (a
 scenario that random driving often solves cannot separate methods). `rdm` is the paper's
-baseline 4: the traffic's own behaviour model (IDM car following,
-MOBIL-style lane choice along the route, yielding to predicted conflicts over the traffic's
-3 s look-ahead) with deterministic settings and no imperfection. `careful` is our
+baseline 4: the traffic's own behaviour model (IDM car following, MOBIL-style lane choice
+along the route, yielding to predicted conflicts over the traffic's 3 s look-ahead) with
+deterministic settings and no imperfection. `careful` is our
 scripted gap-acceptance driver, used to show the scenarios are solvable: it waits at the
 stop line before each conflict zone of its map path, predicts the observed vehicles along
 their lane-graph branches, goes only if its whole path through the zone stays clear (with
 more clearance for fast cars and for waiting cars that may pull away), and does not stop
 inside a crossing once committed.
 
-`rdm` and `careful` read only the observation (ego-centric, so they run unchanged on every backend) plus
-the lane graph and mission, which any driver with a map has.
+`rdm` and `careful` read only the observation (ego-centric, so they run unchanged on every
+backend) plus the lane graph and mission, which any driver with a map has.
 """
 
 from __future__ import annotations

@@ -57,7 +57,8 @@ PAPER_FILE = Path(__file__).with_name("paper_results.json")
 PAPER_SEEDS = 5
 #: The paper's scenarios, in its column order; others found come after them.
 SCENARIO_ORDER = ("left_turn", "double_merge", "roundabout_a", "roundabout_b", "roundabout_c")
-#: Row order: the random floor, the paper's (RDM, PPO, SAC, DrQ, DT, MST, Proposed), ours beside, then the ablations.
+#: Row order: the random floor, the paper's (RDM, PPO, SAC, DrQ, DT, MST, Proposed), ours
+#: beside, then the ablations.
 AGENT_ORDER = ("random", "rdm", "careful", "ppo", "sac-lstm", "drq", "dt", "mst", "scenerep",
                "mst-no-ego-routes", "slt-no-routes", "mst-no-routes")
 ABLATIONS = ("mst-no-ego-routes", "slt-no-routes", "mst-no-routes")

@@ -24,7 +24,7 @@ Traffic (paper Table I as the authors' code realises it, `paper-scenarios.md`):
   lcCooperative U(0, 1), jmIgnoreFoeProb U(0, 1) with jmIgnoreFoeSpeed 50 m/s (SUMO only
   ignores foes slower than this: without it the probability would act on standing foes
   only), junction impatience U(0, 1); and jmIgnoreJunctionFoeProb equal to the type's
-  jmIgnoreFoeProb (`JUNCTION_FOE_IGNORING`).
+  jmIgnoreFoeProb (since build version 2).
 
 Why jmIgnoreJunctionFoeProb: SUMO's jmIgnoreFoeProb acts only on the vehicle that must
 yield. A vehicle with right of way still brakes for any foe already inside the junction,
@@ -57,9 +57,6 @@ VARIANTS = {"left_turn": 20, "double_merge": 40, "roundabout": 20}
 TYPES = {"left_turn": 4, "double_merge": 6, "roundabout": 4}
 SPEED_GAIN = (1.0, 2.0)
 IGNORE_FOE_SPEED = 50.0  # m/s: foes at any speed may be ignored
-#: Whether traffic also ignores foes that are already inside a junction (the ego once it has
-#: driven in), with its jmIgnoreFoeProb: SUMO's jmIgnoreJunctionFoeProb (module doc).
-JUNCTION_FOE_IGNORING = True
 SPLIT_SEED_BASE = {"train": 10_000, "test": 20_000}
 
 
@@ -104,7 +101,7 @@ def traffic_definition(spec: ScenarioSpec, flow_scale: float = 1.0) -> dict:
             variants[variant_name(split, k)] = dict(
                 seed=seed, types=driver_types(split_spec.drivers, TYPES[fam], rng), sigma=split_spec.drivers.sigma
             )
-    return dict(rate=spec.flow_rate * flow_scale, variants=variants, junction_foe_ignoring=JUNCTION_FOE_IGNORING)
+    return dict(rate=spec.flow_rate * flow_scale, variants=variants)
 
 
 def _versions() -> dict:
@@ -149,7 +146,8 @@ def _sstudio_traffic(net: networks.NetworkDef, definition: dict, variant: dict):
                 ignore_foe_prob=round(m["ignore_foe_prob"], 4),
                 ignore_foe_speed=IGNORE_FOE_SPEED,
                 impatience=round(m["junction_impatience"], 4),
-                **({"ignore_junction_foe_prob": round(m["ignore_foe_prob"], 4)} if JUNCTION_FOE_IGNORING else {}),
+                # also foes already inside the junction, with the same probability (module doc)
+                ignore_junction_foe_prob=round(m["ignore_foe_prob"], 4),
             ),
         )
         actors[actor] = 1.0
