@@ -1,0 +1,88 @@
+"""How SUMO's traffic treats the SMARTS ego: the `random` driver on test episodes with one
+thing about the ego's twin in SUMO changed (docs/experiments/smarts-traffic.md):
+
+    .venv/bin/python scripts/probe_smarts_ego.py hidden left_turn 50
+    .venv/bin/python scripts/probe_smarts_ego.py route roundabout_a 20
+    .venv/bin/python scripts/probe_smarts_ego.py tau left_turn 20 --tau 1 --decel 4.5
+
+SMARTS adds the ego to SUMO as an external vehicle (tau 4 s, decel 6 m/s^2) and places it
+every step with TraCI `moveToXY(keepRoute=2)`: at its exact position, on whichever lane is
+nearest. The modes change, for this process only:
+
+- `smarts`: nothing (the backend as it is);
+- `tau`: the twin's tau and decel (`--tau`, `--decel`);
+- `route`: placed as SMARTS does until it is on a lane, then on its SUMO route's lanes only
+  (keepRoute 3; SMARTS sets that route to the ego's mission route as it drives), so it is
+  not mapped onto a lane it cuts across;
+- `hidden`: keepRoute 3 from the first placement on (before the twin is on any lane or
+  has a route), which leaves it on no lane at all (SUMO reports lane ""):
+  traffic never sees the ego, as a leader or as a junction foe. (keepRoute 1, lane centres
+  on the route, is no such thing: the twin stayed parked on another road's lane.)
+  The probe counts the steps on which the twin was on a lane; in this mode they must be 0.
+
+Prints one JSON line: the mode, the rates, and the steps with the twin on a SUMO lane.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from smarts.core import sumo_traffic_simulation as sts
+
+from scenerep.evaluation import evaluate_rule_based
+
+MODES = ("smarts", "tau", "route", "hidden")
+
+
+def patch(mode: str, tau: float, decel: float, seen: dict[str, int]) -> None:
+    """Change SMARTS' SUMO provider's handling of external vehicles (the ego) for `mode`."""
+    create, move = sts.SumoTrafficSimulation._create_vehicle, sts.SumoTrafficSimulation._move_vehicle
+
+    def create_patched(self, vehicle_id, dimensions, role):
+        create(self, vehicle_id, dimensions, role)
+        if mode == "tau":
+            self._traci_conn.vehicle.setTau(vehicle_id, tau)
+            self._traci_conn.vehicle.setDecel(vehicle_id, decel)
+
+    def move_patched(self, vehicle_id, position, heading, speed):
+        conn = self._traci_conn
+        on_lane = bool(conn.vehicle.getLaneID(vehicle_id))
+        seen["steps"] += 1
+        seen["on_lane"] += on_lane
+        if mode in ("smarts", "tau"):
+            return move(self, vehicle_id, position, heading, speed)
+        # route: SMARTS' placement until the twin is on a lane, then onto its route's lanes only
+        # hidden: restricted to its route from the first placement on, SUMO never puts it on a lane
+        keep = 0b011 if mode == "hidden" or on_lane else 0b010
+        x, y, _ = position
+        conn.vehicle.moveToXY(vehID=vehicle_id, edgeID="", laneIndex=-1, x=x, y=y, angle=heading,
+                              keepRoute=keep)
+        conn.vehicle.setSpeed(vehicle_id, speed)
+
+    sts.SumoTrafficSimulation._create_vehicle = create_patched
+    sts.SumoTrafficSimulation._move_vehicle = move_patched
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("mode", choices=MODES)
+    p.add_argument("scenario")
+    p.add_argument("episodes", type=int)
+    p.add_argument("--tau", type=float, default=1.0)
+    p.add_argument("--decel", type=float, default=4.5)
+    args = p.parse_args()
+    seen = {"steps": 0, "on_lane": 0}
+    patch(args.mode, args.tau, args.decel, seen)
+    r = evaluate_rule_based("random", args.scenario, backend="smarts", split="test", episodes=args.episodes,
+                            progress=False)
+    if args.mode == "hidden" and seen["on_lane"]:
+        raise SystemExit(f"hidden: the ego's SUMO twin was on a lane on {seen['on_lane']} steps")
+    print(json.dumps(dict(mode=args.mode, scenario=args.scenario, episodes=args.episodes,
+                          **{k: r[k] for k in ("success_rate", "collision_rate", "stagnation_rate",
+                                               "off_route_rate", "sim_errors")},
+                          twin_steps=seen["steps"], twin_on_lane=seen["on_lane"])))
+
+
+if __name__ == "__main__":
+    main()
