@@ -298,3 +298,48 @@ def test_compiled_and_eager_runs_are_one_method():
     assert "compile" not in flat_settings(compiled)
     assert {k: v for k, v in flat_settings(eager).items() if k != "seed"} == \
         {k: v for k, v in flat_settings(compiled).items() if k != "seed"}
+
+
+def test_the_plan_lists_done_started_and_missing_seeds_with_the_hours_left(tmp_path):
+    """`--plan SPEC`: a seed is done with the trial's settings and traffic, its planned steps,
+    every planned evaluation and its weights; the rest is listed with its CPU-hours."""
+    spec = tmp_path / "plan.toml"
+    spec.write_text('name = "mini"\n[grid]\nagents = ["mst", "rdm"]\nscenarios = ["left_turn"]\n'
+                    'seeds = [0, 1, 2, 3, 4]\n[train]\nsteps = 1000\n[settings]\nlr = 1e-4\ninit_alpha = 0.1\n'
+                    '[evaluate]\ncheckpoints = ["best", "last"]\n[estimate]\nsteps_per_s = { mst = 10 }\n')
+    root = tmp_path / "runs"
+    done = _run(root, "mst", "left_turn", 0, init_alpha=0.1)
+    (done / "policy.pt").write_bytes(b"weights")
+    best_only = _run(root, "mst", "left_turn", 1, init_alpha=0.1)
+    (best_only / "policy.pt").write_bytes(b"weights")
+    stopped = _run(root, "mst", "left_turn", 2, init_alpha=0.1)
+    with open(stopped / "progress.csv") as f:  # stopped at step 400 of 1000
+        rows = f.read().splitlines()[:3]
+    (stopped / "progress.csv").write_text("\n".join(rows) + "\n")
+    no_weights = _run(root, "mst", "left_turn", 3, init_alpha=0.1)
+    other_traffic = _run(root, "mst", "left_turn", 4, init_alpha=0.1, traffic={"junctions": "straight"})
+    (other_traffic / "policy.pt").write_bytes(b"weights")
+    other_setting = _run(root / "b", "mst", "left_turn", 4, init_alpha=1.0)
+    (other_setting / "policy.pt").write_bytes(b"weights")
+    for run in (done, no_weights, other_traffic, other_setting):
+        for which in ("best", "last"):
+            _evaluate(run, 30, which=which)
+    _evaluate(best_only, 30, which="best")
+    _evaluate(stopped, 20, which="best")
+    summary = build_report([root], tmp_path / "report", reps=REPS, plans=[spec])
+    row = next(r for r in _rows(tmp_path / "report" / "plan_mini.csv") if r["agent"] == "mst")
+    assert (row["done"], row["trained_not_evaluated"], row["no_weights"], row["partial_steps"], row["missing"]) == \
+        ("0", "1", "3", "2:400", "4")
+    assert int(row["remaining_steps"]) == 600 + 1000 + 1000  # seed 2's rest, seed 3 again, seed 4
+    assert float(row["cpu_hours"]) == pytest.approx(2600 / 10 / 3600, abs=0.01)
+    rdm = next(r for r in _rows(tmp_path / "report" / "plan_mini.csv") if r["agent"] == "rdm")
+    assert (rdm["done"], rdm["missing"]) == ("", "evaluation")
+    text = summary.path.read_text()
+    assert "## The plan: cells done and missing" in text and "1 of 6 trials done" in text
+    _evaluate(None, 25, folder=root / "rdm_left_turn", agent="rdm", scenario="left_turn")
+    build_report([root], tmp_path / "report", reps=REPS, plans=[spec])
+    rdm = next(r for r in _rows(tmp_path / "report" / "plan_mini.csv") if r["agent"] == "rdm")
+    assert (rdm["done"], rdm["missing"]) == ("evaluated", "")
+    assert "2 of 6 trials done" in (tmp_path / "report" / "report.md").read_text()
+    with pytest.raises(ValueError, match="does not exist"):
+        build_report([root], tmp_path / "report", reps=REPS, plans=[tmp_path / "none.toml"])

@@ -33,7 +33,7 @@ import statistics
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from scenerep.analysis.curves import (
     curve_on_grid,
@@ -52,6 +52,9 @@ from scenerep.analysis.seeds import (
 )
 from scenerep.runs import flat_settings, read_json
 
+if TYPE_CHECKING:
+    from scenerep.sweep import Sweep
+
 PAPER_FILE = Path(__file__).with_name("paper_results.json")
 #: Training seeds per method and scenario in the paper ("each experiment is conducted 5 times").
 PAPER_SEEDS = 5
@@ -69,7 +72,8 @@ _SKIP_DIRS = {"trajectories", "videos", "tensorboard", "checkpoints", "__pycache
 _RATE_NAMES = {"success_rate": "success", "collision_rate": "collision", "stagnation_rate": "stagnation"}
 #: The files a report writes: removed from REPORT first, so no stale figure stays behind.
 _OUTPUT_GLOBS = ("report.md", "table3_*.csv", "table4_*.csv", "table5_*.csv", "tg_*.csv", "tg_*.png",
-                 "curves_*.png", "curves_*.csv", "aggregate_*.csv", "runs.csv", "skipped.csv", "duplicates.csv")
+                 "curves_*.png", "curves_*.csv", "aggregate_*.csv", "runs.csv", "skipped.csv", "duplicates.csv",
+                 "plan_*.csv")
 
 
 # ----------------------------------------------------------------------------- reading
@@ -506,8 +510,10 @@ def _method_order(methods: dict[str, str]) -> list[str]:
 class _Report:
     """Builds report.md section by section from what `discover` found."""
 
-    def __init__(self, found: Found, out: Path, split: str, checkpoint: str, reps: int):
+    def __init__(self, found: Found, out: Path, split: str, checkpoint: str, reps: int,
+                 plans: list[Sweep] | None = None):
         self.found, self.out, self.split, self.checkpoint, self.reps = found, out, split, checkpoint, reps
+        self.plans = list(plans or [])
         self.other = "last" if checkpoint == "best" else "best"
         self.paper = load_paper()
         self.rl = _rliable()
@@ -885,6 +891,61 @@ class _Report:
         self.add(f"CSV: `aggregate_iqm_{self.split}_{self.checkpoint}.csv`, "
                  f"`aggregate_improvement_{self.split}_{self.checkpoint}.csv`.", "")
 
+    def plan(self) -> None:
+        """Per sweep spec given (`--plan`): its cells, which seeds are done, started or
+        missing, and the single-run CPU-hours the rest needs at the spec's steps/s."""
+        from scenerep.analysis.plan import plan_cells
+
+        if not self.plans:
+            return
+        self.add("## The plan: cells done and missing", "",
+                 "Each sweep spec's trials matched against the runs found: a seed is done when a run with the "
+                 "trial's settings and traffic trained its planned steps, has every planned evaluation and kept "
+                 "its weights "
+                 "(runs on other settings or traffic, e.g. `junctions straight`, count in the tables above, "
+                 "not here). CPU-hours: the rest's steps at the spec's `[estimate] steps_per_s`, one run per "
+                 "core.", "")
+        for sweep in self.plans:
+            cells = plan_cells(self.found, sweep)
+            rows, rows_csv = [], []
+            for c in cells:
+                name = c.agent + (f" ({c.variant})" if c.variant else "")
+                if c.learned:
+                    partial = ", ".join(f"{s} ({r / 1000:.0f}k)" for s, r in sorted(c.partial.items()))
+                    hours = "?" if c.hours is None else f"{c.hours:.1f}"
+                    rows.append([f"`{name}`", c.scenario, f"{len(c.done)} of {len(c.seeds)}",
+                                 " ".join(map(str, c.done)) or "-",
+                                 " ".join(map(str, c.no_weights)) or "-",
+                                 " ".join(map(str, c.trained_only)) or "-", partial or "-",
+                                 " ".join(map(str, c.missing)) or "-", hours])
+                else:
+                    rows.append([f"`{name}`", c.scenario, "done" if c.evaluated else "missing",
+                                 "", "", "", "", "", "0.0"])
+                # a rule-based cell has no seeds: its one evaluation is done or missing
+                done = " ".join(map(str, c.done)) if c.learned else ("evaluated" if c.evaluated else "")
+                missing = " ".join(map(str, c.missing)) if c.learned else ("" if c.evaluated else "evaluation")
+                rows_csv.append([sweep.name, c.agent, c.variant or "", c.scenario, c.backend,
+                                 " ".join(map(str, c.seeds)), done,
+                                 " ".join(map(str, c.no_weights)), " ".join(map(str, c.trained_only)),
+                                 " ".join(f"{s}:{int(r)}" for s, r in sorted(c.partial.items())),
+                                 missing, int(c.learned and c.remaining_steps),
+                                 "" if c.hours is None else round(c.hours, 2)])
+            learned = [c for c in cells if c.learned]
+            n_done = sum(len(c.done) for c in learned) + sum(c.evaluated for c in cells if not c.learned)
+            n_all = sum(len(c.seeds) for c in learned) + sum(1 for c in cells if not c.learned)
+            known = [c.hours for c in learned if c.hours is not None]
+            unknown = sorted({c.agent for c in learned if c.hours is None})
+            hours = f"about {sum(known):.0f} CPU-hours" + (
+                f" plus the runs of {', '.join(unknown)} (no steps/s estimate)" if unknown else "")
+            head = ["sweep", "agent", "variant", "scenario", "backend", "seeds", "done", "no_weights",
+                    "trained_not_evaluated", "partial_steps", "missing", "remaining_steps", "cpu_hours"]
+            name = self.csv(f"plan_{sweep.name}.csv", head, rows_csv)
+            self.add(f"### `{self.show(sweep.path)}` ({sweep.name}): {n_done} of {n_all} trials done", "",
+                     f"The rest needs {hours}.", "",
+                     _md(["cell", "scenario", "seeds done", "done", "no weights kept", "trained, not evaluated",
+                          "stopped early",
+                          "missing", "CPU-h for the rest"], rows), "", f"CSV: `{name}`.", "")
+
     def runs(self) -> None:
         """Every run folder found: what trained, how far, its weights and evaluations."""
         rows, rows_csv = [], []
@@ -956,6 +1017,7 @@ class _Report:
         self.tg()
         self.curves()
         self.aggregate()
+        self.plan()
         self.runs()
         self.problems()
         self.paper_notes()
@@ -967,15 +1029,19 @@ class _Report:
 
 
 def build_report(dirs: list[Path], out: Path, split: str = "test", checkpoint: str = "best",
-                 reps: int = 2000) -> ReportSummary:
+                 reps: int = 2000, plans: list[Path] | None = None) -> ReportSummary:
     """Read every evaluation and run folder under `dirs`; write REPORT `out`/report.md, a
-    CSV per table and the figures. `reps`: bootstrap resamples per interval."""
+    CSV per table and the figures. `reps`: bootstrap resamples per interval. `plans`: sweep
+    specs whose cells the report checks off (done, started, missing, CPU-hours left)."""
     if checkpoint not in ("best", "last"):
         raise ValueError(f"checkpoint must be best or last, got {checkpoint!r}")
     if reps < 100:
         raise ValueError(f"reps must be at least 100 bootstrap resamples, got {reps}")
+    from scenerep.sweep import load_sweep
+
+    sweeps = [load_sweep(p) for p in plans or []]  # a bad spec fails before any reading
     found = discover([Path(d) for d in dirs])
-    return _Report(found, Path(out), split, checkpoint, reps).write()
+    return _Report(found, Path(out), split, checkpoint, reps, sweeps).write()
 
 
 README_BEGIN = "<!-- scenerep report: Table III (best checkpoint); generated, do not edit -->"

@@ -15,7 +15,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from scenerep.analysis.report import build_report
 
     summary = build_report([Path(d) for d in args.dirs], Path(args.out), split=args.split,
-                           checkpoint=args.checkpoint, reps=args.reps)
+                           checkpoint=args.checkpoint, reps=args.reps, plans=[Path(x) for x in args.plan or []])
     print(summary.path)
     print(f"{summary.cells} cells, {summary.runs} runs, {summary.skipped} skipped, "
           f"{summary.duplicates} duplicates set aside")
@@ -39,6 +39,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--checkpoint", default="best", choices=("best", "last"),
                    help="the checkpoint of the main tables (default: best, the paper's protocol)")
     p.add_argument("--reps", type=positive_int, default=2000, help="bootstrap resamples per interval (default 2000)")
+    p.add_argument("--plan", action="append", default=None, metavar="SPEC",
+                   help="a sweep spec (TOML, repeatable): list its cells' seeds done, stopped early and missing, "
+                        "and the CPU-hours the rest needs")
     p.add_argument("--readme", default=None, metavar="FILE",
                    help="also put the main Table III into FILE between its generated-block markers (README.md)")
     p.set_defaults(func=cmd_report)
