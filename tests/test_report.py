@@ -280,6 +280,9 @@ def test_readme_block_is_replaced_between_its_markers(tmp_path):
     block = readme_block(report, "results/report")
     assert block.startswith(README_BEGIN) and block.endswith(README_END)
     assert "#### highway backend" in block and "**78**" in block and "last checkpoint" not in block
+    assert "`scenerep report results --out results/report --readme README.md`" in block
+    planned = readme_block(report, "results/report", ["experiments/table2.toml"])
+    assert "`scenerep report results --out results/report --plan experiments/table2.toml --readme README.md`" in planned
     readme = tmp_path / "README.md"
     readme.write_text(f"# x\n\nbefore\n{README_BEGIN}\nstale table\n{README_END}\nafter\n")
     update_readme(readme, block)

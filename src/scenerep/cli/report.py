@@ -22,7 +22,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.readme:
         from scenerep.analysis.report import readme_block, update_readme
 
-        update_readme(Path(args.readme), readme_block(Path(summary.path).read_text(), args.out))
+        update_readme(Path(args.readme), readme_block(Path(summary.path).read_text(), args.out, args.plan))
         print(f"updated the generated table in {args.readme}")
     return 0
 
