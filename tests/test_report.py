@@ -346,3 +346,22 @@ def test_the_plan_lists_done_started_and_missing_seeds_with_the_hours_left(tmp_p
     assert "2 of 6 trials done" in (tmp_path / "report" / "report.md").read_text()
     with pytest.raises(ValueError, match="does not exist"):
         build_report([root], tmp_path / "report", reps=REPS, plans=[tmp_path / "none.toml"])
+
+
+def test_the_papers_order_is_checked_pair_by_pair_with_the_intervals(tmp_path):
+    """Paper, left turn: scenerep 94 > mst 88 > RDM 2. Ours: mst 90% > RDM 40% > scenerep 20%;
+    a pair is resolved where the Wilson intervals are disjoint; the README gets the summary."""
+    from scenerep.analysis.report import readme_block
+
+    root = tmp_path / "runs"
+    _evaluate(_run(root, "scenerep", "left_turn", 0), 10)
+    _evaluate(_run(root, "mst", "left_turn", 0), 45)
+    _evaluate(None, 20, folder=root / "rdm_left_turn", agent="rdm", scenario="left_turn")
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+    verdicts = {(r["agent_a"], r["agent_b"]): r["verdict"]
+                for r in _rows(tmp_path / "report" / "ordering_test_best.csv")}
+    assert verdicts == {("scenerep", "mst"): "reversed", ("mst", "rdm"): "holds",
+                        ("scenerep", "rdm"): "reversed, within noise"}
+    block = readme_block(summary.path.read_text(), "results/report")
+    assert "**highway**: 1 of 3 pairs in the paper's order, 1 of them resolved; 1 resolved against it" in block
+    assert "left_turn: `scenerep` 20 [11, 33] below `mst` 90 [79, 96] (paper 94 > 88)" in block

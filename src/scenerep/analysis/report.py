@@ -73,7 +73,7 @@ _RATE_NAMES = {"success_rate": "success", "collision_rate": "collision", "stagna
 #: The files a report writes: removed from REPORT first, so no stale figure stays behind.
 _OUTPUT_GLOBS = ("report.md", "table3_*.csv", "table4_*.csv", "table5_*.csv", "tg_*.csv", "tg_*.png",
                  "curves_*.png", "curves_*.csv", "aggregate_*.csv", "runs.csv", "skipped.csv", "duplicates.csv",
-                 "plan_*.csv")
+                 "plan_*.csv", "ordering_*.csv")
 
 
 # ----------------------------------------------------------------------------- reading
@@ -639,6 +639,78 @@ class _Report:
                                  for s in scenarios)] for m in _method_order(agents)]
             self.add(f"### {backend} backend", "", _md(["method", *scenarios], rows), "")
 
+    def representative(self, backend: str, checkpoint: str) -> dict[tuple[str, str], Cell]:
+        """(agent, scenario) -> the one cell standing for that agent in comparisons with the
+        paper: its method with the most seeds (then the most test episodes, then the name
+        closest to the plain agent)."""
+        best: dict[tuple[str, str], Cell] = {}
+        for (m, sc), c in self.table_cells(backend, checkpoint).items():
+            key = (str(c.key["agent"]), sc)
+            rank = (c.seeds, sum(_counted(r) for r in c.results), -len(m))
+            old = best.get(key)
+            if old is None or rank > (old.seeds, sum(_counted(r) for r in old.results), -len(old.key["method"])):
+                best[key] = c
+        return best
+
+    def ordering(self) -> None:
+        """Where the paper's order of methods holds on our scenarios: every pair of agents
+        the paper ranks on a scenario, ours beside it, with the Wilson intervals of success
+        (disjoint intervals: a difference these episodes resolve)."""
+        self.add(f"{ORDERING_TITLE} ({self.checkpoint} checkpoint)", "",
+                 "For every pair of our agents that the paper ranks on a scenario (its Table III success), "
+                 "our success with its Wilson 95% interval over the pooled test episodes. **holds**: ours in "
+                 "the paper's order with disjoint intervals; *holds, within noise*: in its order, intervals "
+                 "overlapping; *reversed, within noise*; **reversed**: the other order, disjoint intervals. "
+                 "Each agent is represented by its method with the most seeds (named in the row).", "")
+        rows_csv, tables, bullets = [], [], []
+        for backend in self.backends:
+            cells = self.representative(backend, self.checkpoint)
+            rows, against = [], []
+            for sc in _scenario_order({s for _, s in cells}):
+                ranked = []
+                for (agent, s), c in cells.items():
+                    _, pv = _paper_cell(self.paper, "test_results", agent, sc)
+                    if s == sc and pv:
+                        ranked.append((float(pv["success"]), agent, c))
+                ranked.sort(key=lambda t: (-t[0], t[1]))
+                for i, (pa, a, ca) in enumerate(ranked):
+                    for pb, b, cb in ranked[i + 1:]:
+                        if pa == pb:
+                            continue
+                        ma, mb = ca.rates["success_rate"][0], cb.rates["success_rate"][0]
+                        apart = ca.wilson[0] > cb.wilson[1] or cb.wilson[0] > ca.wilson[1]
+                        verdict = ("**holds**" if apart else "*holds, within noise*") if ma > mb else \
+                            ("**reversed**" if apart else "*reversed, within noise*")
+                        if ma == mb:
+                            verdict = "*tied*"
+                        if verdict == "**reversed**":
+                            against.append(f"{sc}: `{a}` {_pct(ma)} {_interval(ca.wilson)} below `{b}` {_pct(mb)} "
+                                           f"{_interval(cb.wilson)} (paper {pa:.0f} > {pb:.0f})")
+                        rows.append([sc, f"`{a}` > `{b}` ({pa:.0f} > {pb:.0f})",
+                                     f"`{ca.key['method']}` {_pct(ma)} {_interval(ca.wilson)}",
+                                     f"`{cb.key['method']}` {_pct(mb)} {_interval(cb.wilson)}", verdict])
+                        rows_csv.append([backend, sc, a, b, pa, pb, ca.key["method"], cb.key["method"],
+                                         100 * ma, 100 * mb, *_pct_pair(ca.wilson), *_pct_pair(cb.wilson),
+                                         verdict.strip("*")])
+            if rows:
+                held = sum("holds" in r[-1] for r in rows)
+                resolved = sum(r[-1] == "**holds**" for r in rows)
+                bullets.append(f"- **{backend}**: {held} of {len(rows)} pairs in the paper's order, {resolved} of "
+                               f"them resolved; {len(against)} resolved against it"
+                               + (": " + "; ".join(against) + "." if against else "."))
+                tables += [f"### {backend} backend", "",
+                           _md(["scenario", "paper", "higher in the paper (ours)", "lower in the paper (ours)",
+                                "on our runs"], rows), ""]
+        if not rows_csv:
+            self.add("No scenario has two of our agents that the paper ranks.", "")
+            return
+        self.add(*bullets, "", *tables)
+        name = self.csv(f"ordering_{self.split}_{self.checkpoint}.csv",
+                        ["backend", "scenario", "agent_a", "agent_b", "paper_a", "paper_b", "method_a", "method_b",
+                         "success_a", "success_b", "wilson_a_lo", "wilson_a_hi", "wilson_b_lo", "wilson_b_hi",
+                         "verdict"], rows_csv)
+        self.add(f"CSV (percent): `{name}`.", "")
+
     def table4(self) -> None:
         """Table IV: completion time of the successful episodes, mean ± std over seeds."""
         self.add(f"## Table IV: completion time ({self.checkpoint} checkpoint)", "",
@@ -1011,6 +1083,7 @@ class _Report:
                     old.unlink()
         self.header()
         cells = self.table3(self.checkpoint)
+        self.ordering()
         self.table3(self.other)
         self.table4()
         self.table5()
@@ -1044,6 +1117,7 @@ def build_report(dirs: list[Path], out: Path, split: str = "test", checkpoint: s
     return _Report(found, Path(out), split, checkpoint, reps, sweeps).write()
 
 
+ORDERING_TITLE = "## The paper's order of methods"
 README_BEGIN = "<!-- scenerep report: Table III (best checkpoint); generated, do not edit -->"
 README_END = "<!-- end of scenerep report -->"
 
@@ -1055,6 +1129,14 @@ def readme_block(report_md: str, report_dir: str, plans: list[str] | None = None
     start = report_md.index("## Table III")
     end = report_md.index("\n## ", start + 1)
     body = report_md[start:end].strip().split("\n", 1)[1].strip().replace("### ", "#### ")  # under a README ###
+    if ORDERING_TITLE in report_md:  # its summary: where the paper's order holds, where not
+        o = report_md.index(ORDERING_TITLE)
+        section = report_md[o:report_md.index("\n## ", o + 1)]
+        bullets = [line for line in section.splitlines() if line.startswith("- **")]
+        if bullets:
+            body += ("\n\n#### The paper's order of methods\n\nPairs of our agents the paper ranks, with "
+                     "intervals resolved (disjoint Wilson 95% intervals) or not; every pair is in the report.\n\n"
+                     + "\n".join(bullets))
     command = f"scenerep report results --out {report_dir}" + "".join(f" --plan {p}" for p in plans or [])
     missing = ", the cells of the plan still missing" if plans else ""
     return "\n".join([README_BEGIN, "", f"Generated by `{command} --readme README.md` "
