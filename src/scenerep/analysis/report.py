@@ -766,12 +766,13 @@ class _Report:
         """(agent, scenario) -> the one cell standing for that agent in comparisons with the
         paper: its method with the most seeds (then the most test episodes, then the name
         closest to the plain agent)."""
+        def rank(c: Cell) -> tuple[int, int, int]:
+            return c.seeds, sum(_counted(r) for r in c.results), -len(str(c.key["method"]))
+
         best: dict[tuple[str, str], Cell] = {}
-        for (m, sc), c in self.table_cells(backend, checkpoint).items():
+        for (_, sc), c in self.table_cells(backend, checkpoint).items():
             key = (str(c.key["agent"]), sc)
-            rank = (c.seeds, sum(_counted(r) for r in c.results), -len(m))
-            old = best.get(key)
-            if old is None or rank > (old.seeds, sum(_counted(r) for r in old.results), -len(old.key["method"])):
+            if key not in best or rank(c) > rank(best[key]):
                 best[key] = c
         return best
 
