@@ -14,6 +14,10 @@ nearest. The modes change, for this process only:
 - `route`: placed as SMARTS does until it is on a lane, then on its SUMO route's lanes only
   (keepRoute 3; SMARTS sets that route to the ego's mission route as it drives), so it is
   not mapped onto a lane it cuts across;
+- `emergency`: every traffic vType's emergencyDecel set to `--emergency-decel` (the built
+  vTypes carry decel 4.5 and no emergencyDecel, so SUMO's passenger default of 9 m/s^2
+  applies; the highway backend's cars brake at up to 6): how hard traffic can brake for an
+  ego that pulls out in front of it;
 - `hidden`: keepRoute 3 from the first placement on (before the twin is on any lane or
   has a route), which leaves it on no lane at all (SUMO reports lane ""):
   traffic never sees the ego, as a leader or as a junction foe. (keepRoute 1, lane centres
@@ -32,10 +36,10 @@ from smarts.core import sumo_traffic_simulation as sts
 
 from scenerep.evaluation import evaluate_rule_based
 
-MODES = ("smarts", "tau", "route", "hidden")
+MODES = ("smarts", "tau", "route", "hidden", "emergency")
 
 
-def patch(mode: str, tau: float, decel: float, seen: dict[str, int]) -> None:
+def patch(mode: str, tau: float, decel: float, seen: dict[str, int], emergency_decel: float = 4.5) -> None:
     """Change SMARTS' SUMO provider's handling of external vehicles (the ego) for `mode`."""
     create, move = sts.SumoTrafficSimulation._create_vehicle, sts.SumoTrafficSimulation._move_vehicle
 
@@ -44,13 +48,19 @@ def patch(mode: str, tau: float, decel: float, seen: dict[str, int]) -> None:
         if mode == "tau":
             self._traci_conn.vehicle.setTau(vehicle_id, tau)
             self._traci_conn.vehicle.setDecel(vehicle_id, decel)
+        if mode == "emergency":
+            types = self._traci_conn.vehicletype
+            for type_id in types.getIDList():
+                if type_id.startswith("car"):  # the scenario's driver types (sstudio names them carK-...)
+                    types.setEmergencyDecel(type_id, emergency_decel)
+                    seen["types_set"] = seen.get("types_set", 0) + 1
 
     def move_patched(self, vehicle_id, position, heading, speed):
         conn = self._traci_conn
         on_lane = bool(conn.vehicle.getLaneID(vehicle_id))
         seen["steps"] += 1
         seen["on_lane"] += on_lane
-        if mode in ("smarts", "tau"):
+        if mode in ("smarts", "tau", "emergency"):
             return move(self, vehicle_id, position, heading, speed)
         # route: SMARTS' placement until the twin is on a lane, then onto its route's lanes only
         # hidden: restricted to its route from the first placement on, SUMO never puts it on a lane
@@ -71,9 +81,10 @@ def main() -> None:
     p.add_argument("episodes", type=int)
     p.add_argument("--tau", type=float, default=1.0)
     p.add_argument("--decel", type=float, default=4.5)
+    p.add_argument("--emergency-decel", type=float, default=4.5)
     args = p.parse_args()
     seen = {"steps": 0, "on_lane": 0}
-    patch(args.mode, args.tau, args.decel, seen)
+    patch(args.mode, args.tau, args.decel, seen, args.emergency_decel)
     r = evaluate_rule_based("random", args.scenario, backend="smarts", split="test", episodes=args.episodes,
                             progress=False)
     if args.mode == "hidden" and seen["on_lane"]:
@@ -81,7 +92,8 @@ def main() -> None:
     print(json.dumps(dict(mode=args.mode, scenario=args.scenario, episodes=args.episodes,
                           **{k: r[k] for k in ("success_rate", "collision_rate", "stagnation_rate",
                                                "off_route_rate", "sim_errors")},
-                          twin_steps=seen["steps"], twin_on_lane=seen["on_lane"])))
+                          twin_steps=seen["steps"], twin_on_lane=seen["on_lane"],
+                          traffic_types_set=seen.get("types_set", 0))))
 
 
 if __name__ == "__main__":
