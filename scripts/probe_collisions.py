@@ -38,7 +38,8 @@ def collision_class(vehicles, ego_lane: str | None, start: set[str], target: set
     whether the two were on one lane (or the ego off its lane's centre: changing lane)."""
     p, h, v = vehicles.position_N2, vehicles.heading_N, vehicles.velocity_N2
     if len(p) < 2:
-        return {"kind": "no_traffic", "place": "-", "gap_m": float("nan")}
+        return {"kind": "no_traffic", "place": "-", "gap_m": float("nan"), "same_lane": False,
+                "ego_off_centre_m": float("nan"), "ego_speed": float(np.hypot(*v[0])), "partner_speed": float("nan")}
     d = np.hypot(*(p[1:] - p[0]).T)
     j = 1 + int(np.argmin(d))
     rel = p[j] - p[0]
@@ -114,8 +115,7 @@ def main() -> None:
         speeds[res.outcome].append(float(np.mean(rec["speed"])) if rec["speed"] else 0.0)
         if res.outcome == "collision" and "vehicles" in rec:
             m = env.backend.mission
-            c = collision_class(rec["vehicles"], rec["lane"], set(m.start_lanes), set(m.target_lanes),
-                                env.backend.lane_graph)
+            c = collision_class(rec["vehicles"], rec["lane"], set(m.start_lanes), set(m.target_lanes), graph)
             c.update(episode=i, time_s=res.steps * env.backend.dt)
             collisions.append(c)
             kinds[(c["kind"], c["place"])] += 1

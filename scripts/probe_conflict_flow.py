@@ -61,8 +61,9 @@ def main() -> None:
             v = backend.vehicles()
             d = np.hypot(*(v.position_N2[1:] - centre).T)
             now = {int(x) for x in v.ids[1:][d < args.radius]}
-            arrivals += len(set(v.ids[1:].tolist()) - seen)
-            seen |= set(v.ids[1:].tolist())
+            traffic = set(v.ids[1:].tolist())
+            arrivals += len(traffic - seen)
+            seen |= traffic
             entries += len(now - inside)
             inside = now
             steps += 1
