@@ -9,12 +9,16 @@ import numpy as np
 import pytest
 import torch
 
+from scenerep.agents.rule_based import map_driver
 from scenerep.agents.sac import SACConfig
 from scenerep.cli import main
+from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.registry import PRESETS, make_trainer
 from scenerep.runs import load_agent
 from scenerep.training.checkpoint import CheckpointError
 from scenerep.training.config import TrainConfig
+from scenerep.training import trainer as trainer_module
+from scenerep.training.trainer import EPISODES_PER_SEED, obs_digest
 
 TINY = dict(warmup_steps=40, batch_size=8, buffer_size=600)
 
@@ -209,3 +213,93 @@ def test_update_every_sets_how_many_updates_on_how_large_batches(tmp_path, every
     assert trainer.agent.num_updates == updates and set(sizes) == {batch}
     with pytest.raises(ValueError, match="update_every_mode"):
         SACConfig(update_every_mode="sometimes")
+
+
+@pytest.mark.parametrize("policy", ["rdm", "mixed"])
+def test_warm_up_driver_drives_the_warm_up_and_the_policy_takes_over(tmp_path, policy):
+    """`warmup_policy` rdm stores the RDM driver's actions (those it takes on the same
+    episodes in a separate env) for the warm-up steps, through the simulator worker;
+    `mixed` only on even-numbered episodes; the learned policy acts after the warm-up."""
+    warmup = 250  # RDM drives overtake's first episode to its 150-step limit
+    cfg = TrainConfig(agent="mst", scenario="overtake", steps=300, seed=1, log_every=50, checkpoint_every=1,
+                      threads=1)
+    trainer = make_trainer(cfg, SACConfig(**{**TINY, "warmup_steps": warmup, "warmup_policy": policy}),
+                           tmp_path / "w", progress=False)
+    trainer.train()
+    buf = trainer.learner.buffer
+    rows = np.flatnonzero(buf.is_transition)
+    rows = rows[np.lexsort((buf.step[rows], buf.episode[rows]))]
+    env = ScenarioEnv(scenario="overtake", split="train", frame_skip=1)
+    driver_steps = policy_steps = 0
+    try:
+        for episode in np.unique(buf.episode[rows]):
+            ep_rows = rows[buf.episode[rows] == episode]
+            obs, info = env.reset(seed=1 * EPISODES_PER_SEED + int(episode))
+            driver = map_driver("rdm", *env.scene_map())
+            for row in ep_rows:
+                expected = driver.act(obs, info)
+                agent_step = int(np.sum(buf.episode[rows] < episode)) + int(buf.step[row])
+                driven = agent_step < warmup and (policy == "rdm" or episode % 2 == 0)
+                if driven:
+                    assert np.array_equal(buf.action[row], expected), (episode, buf.step[row])
+                    driver_steps += 1
+                elif agent_step >= warmup:
+                    policy_steps += 1
+                obs, _, term, trunc, info = env.step(buf.action[row])
+                if term or trunc:
+                    break
+    finally:
+        env.close()
+    assert driver_steps > 20 and policy_steps > 20
+    lane = buf.action[rows[:warmup], 1]
+    on_bins = np.isclose(lane[:, None], [-2 / 3, 0.0, 2 / 3]).any(1)
+    if policy == "rdm":
+        assert on_bins.all()  # the driver's lane commands, never a uniform draw
+    else:
+        assert 0 < on_bins.mean() < 1  # uniform draws on the odd episodes
+
+
+def test_resume_in_a_driven_warm_up_episode_is_exact(tmp_path, monkeypatch):
+    """Stopped in an episode the RDM driver drives (episode 1 of seed 0 on the left turn,
+    where it commits to the turn at agent steps 55-59), a run resumes, its new driver sees
+    the replayed states again, so it is in the state it was in, and the run ends as the
+    uninterrupted one."""
+    torch.set_num_threads(1)
+    seen: dict[str, list[list[str]]] = {}
+
+    def recording(run: str):
+        def make(name, lane_graph, mission):
+            driver, states = map_driver(name, lane_graph, mission), []
+            seen.setdefault(run, []).append(states)
+            act = driver.act
+            driver.act = lambda obs, info: (states.append(obs_digest(obs)), act(obs, info))[1]
+            return driver
+        return make
+
+    cfg = TrainConfig(agent="mst", scenario="left_turn", steps=110, seed=0, frame_skip=3, log_every=10,
+                      checkpoint_every=1000, threads=1)
+    agent_cfg = {**TINY, "warmup_steps": 90, "warmup_policy": "rdm"}
+    monkeypatch.setattr(trainer_module, "map_driver", recording("full"))
+    make_trainer(cfg, SACConfig(**agent_cfg), tmp_path / "full", progress=False).train()
+    monkeypatch.setattr(trainer_module, "map_driver", recording("cut"))
+    first = make_trainer(cfg, SACConfig(**agent_cfg), tmp_path / "cut", progress=False)
+    c = first.train(stop_at_step=57)
+    assert c.step == 57 and c.episodes == 1 and c.partial_episode is not None  # in episode 1
+    del first
+    resumed = make_trainer(cfg, SACConfig(**agent_cfg), tmp_path / "cut", resume=True, progress=False)
+    assert resumed.train().step == 110
+    full, cut = seen["full"], seen["cut"]
+    assert len(cut) == len(full) + 1  # episode 1 had two drivers: before the stop and after it
+    assert cut[2] == full[1] and cut[1] == full[1][:len(cut[1])]  # the second saw all of episode 1
+    a, _ = load_agent(tmp_path / "full", "last", "cpu")
+    b, _ = load_agent(tmp_path / "cut", "last", "cpu")
+    for (name, p), q in zip(a.encoder.named_parameters(), b.encoder.parameters()):
+        assert torch.equal(p, q), name
+    rows_a = [r.split(",")[:4] for r in (tmp_path / "full" / "progress.csv").read_text().splitlines()]
+    rows_b = [r.split(",")[:4] for r in (tmp_path / "cut" / "progress.csv").read_text().splitlines()]
+    assert rows_a == rows_b
+
+
+def test_warm_up_policy_choices_are_checked():
+    with pytest.raises(ValueError, match="warmup_policy.*uniform.*rdm.*mixed"):
+        SACConfig(warmup_policy="careful")

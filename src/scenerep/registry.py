@@ -18,14 +18,7 @@ from scenerep.agents.common import seeded_init
 from scenerep.agents.drq import DrQAgent
 from scenerep.agents.dt import DTAgent, DTConfig
 from scenerep.agents.ppo import PPOAgent, PPOConfig
-from scenerep.agents.rule_based import (
-    CAREFUL,
-    RDM,
-    DriverSettings,
-    GapAcceptanceDriver,
-    RandomDriver,
-    RuleBasedDriver,
-)
+from scenerep.agents.rule_based import CAREFUL, RDM, DriverSettings, RandomDriver, RuleBasedDriver, map_driver
 from scenerep.agents.sac import SACAgent, SACConfig
 from scenerep.models.cnn import ConvEncoder
 from scenerep.models.mst import MultiStageTransformer
@@ -213,5 +206,4 @@ def make_rule_based(name: str, env, seed: int = 0) -> RuleBasedDriver | RandomDr
     if name == "random":
         return RandomDriver(seed)
     inner = env.unwrapped
-    cls = GapAcceptanceDriver if name == "careful" else RuleBasedDriver
-    return cls(inner.backend.lane_graph, inner.backend.mission, RULE_BASED[name])
+    return map_driver(name, inner.backend.lane_graph, inner.backend.mission)

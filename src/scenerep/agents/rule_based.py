@@ -633,3 +633,13 @@ class GapAcceptanceDriver(RuleBasedDriver):
             return LANE_KEEP, np.inf
         v_cap = float(np.sqrt(2.0 * 2.0 * max(s_left - 4.0, 0.0)))
         return LANE_KEEP, max(v_cap, 0.0)
+
+
+def map_driver(name: str, lane_graph: LaneGraph, mission: Mission) -> RuleBasedDriver:
+    """Rule-based driver `name`, `rdm` or `careful`, on this lane graph and mission (the
+    drivers that read the map; `random` does not)."""
+    drivers = {"rdm": (RuleBasedDriver, RDM), "careful": (GapAcceptanceDriver, CAREFUL)}
+    if name not in drivers:
+        raise ValueError(f"{name!r} is not a driver that reads the map; those are: {', '.join(drivers)}")
+    cls, settings = drivers[name]
+    return cls(lane_graph, mission, settings)

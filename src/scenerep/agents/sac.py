@@ -50,6 +50,8 @@ N_STEP_BOOTSTRAPS = ("gamma_n", "gamma")
 """Discounts of an N-step target's bootstrap (`SACConfig.n_step_bootstrap`)."""
 UPDATE_EVERY_MODES = ("batch", "gradient_steps")
 """What `SACConfig.update_every` K > 1 does every K-th step (`SACConfig.update_every_mode`)."""
+WARMUP_POLICIES = ("uniform", "rdm", "mixed")
+"""Who drives the warm-up episodes (`SACConfig.warmup_policy`)."""
 
 
 @dataclass
@@ -131,7 +133,12 @@ class SACConfig(DictConfig):
     buffer_size: int = 20_000
     """Replay capacity N_buffer, in stored observations."""
     warmup_steps: int = 5_000
-    """N_init: uniformly random actions before learning starts."""
+    """N_init: agent steps before learning starts, driven as `warmup_policy` says."""
+    warmup_policy: str = "uniform"
+    """Who drives the warm-up: `uniform` (Algorithm 1: uniformly random actions), `rdm` (the
+    rule-based RDM driver drives every warm-up episode) or `mixed` (RDM the even-numbered
+    ones, uniform actions the odd). Not the paper's: for a scenario whose goal uniform actions
+    never reach, so the buffer holds no success to learn from (docs/experiments/double-merge.md)."""
     update_every: int = 1
     """Agent steps per round of updates: 1 is Algorithm 1's one update per step. K > 1 is a
     speed option, never a default (Stable-Baselines3's `train_freq`): every K-th step,
@@ -166,7 +173,8 @@ class SACConfig(DictConfig):
     }
     """Valid range of each number field (checked on construction, and by the CLI's options)."""
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"slt_target": SLT_TARGETS, "n_step_bootstrap": N_STEP_BOOTSTRAPS,
-                                                     "update_every_mode": UPDATE_EVERY_MODES}
+                                                     "update_every_mode": UPDATE_EVERY_MODES,
+                                                     "warmup_policy": WARMUP_POLICIES}
 
     def __post_init__(self) -> None:
         self.critic_hidden = tuple(self.critic_hidden)

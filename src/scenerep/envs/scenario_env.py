@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import asdict
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +25,10 @@ from scenerep.scene.raster import CHANNELS, BevRasterizer, RasterConfig
 from scenerep.scene.render import SceneRenderer, routes_world
 from scenerep.scene.spaces import BEV, CANDIDATE_ROUTES, ROUTE_MASK, StateConfig, observation_space
 from scenerep.scene.state import SceneStateBuilder, from_ego_frame
+
+if TYPE_CHECKING:
+    from scenerep.scene.lane_graph import LaneGraph
+    from scenerep.scene.world import Mission
 
 
 def env_observation_space(state: StateConfig, raster: RasterConfig | None = None) -> gym.spaces.Dict:
@@ -165,6 +169,10 @@ class ScenarioEnv(gym.Env):
         terminated = bool(outcome is not None and outcome.terminated)
         truncated = bool(outcome is not None and outcome.truncated)
         return self._obs, reward(outcome), terminated, truncated, self._info(outcome)
+
+    def scene_map(self) -> tuple[LaneGraph, Mission]:
+        """The lane graph and the ego's mission: what a rule-based driver reads."""
+        return self.backend.lane_graph, self.backend.mission
 
     def render(self) -> np.ndarray | None:
         """With `render_mode="rgb_array"`, the current state as `evaluate --render` draws it

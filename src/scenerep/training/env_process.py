@@ -50,6 +50,8 @@ def _worker(conn, env_kwargs: dict[str, Any]) -> None:
                     result: Any = env.reset(seed=args[0])
                 elif cmd == "step":
                     result = env.step(args[0])
+                elif cmd == "scene_map":
+                    result = env.scene_map()
                 elif cmd == "describe":
                     result = (env.observation_space, env.action_space, env.config())
                 elif cmd == "close":
@@ -119,6 +121,10 @@ class EnvProcess:
 
     def config(self) -> dict:
         return self._config
+
+    def scene_map(self):
+        """`ScenarioEnv.scene_map` of the worker's env: its lane graph and mission."""
+        return self._call("scene_map")
 
     def reset(self, *, seed: int):
         return self._call("reset", seed)

@@ -3,7 +3,7 @@ two implementations, so every agent shares one loop, logging and checkpointing. 
 wraps a built agent (`scenerep.registry.build_learner` picks which by name).
 
 - `OffPolicyLearner` (SAC family: scenerep, mst*, slt-no-routes, sac-lstm, drq): random
-  warm-up actions, a replay buffer, one update per agent step after warm-up (Algorithm 1).
+  warm-up actions (or the RDM driver's, `SACConfig.warmup_policy`), a replay buffer, one update per agent step after warm-up (Algorithm 1).
   The update may run while the simulator steps (`update_due` before the step).
 - `OnPolicyLearner` (ppo): stochastic actions from the start, a rollout of
   `rollout_steps` transitions, then `epochs` of PPO updates on it; the rollout is saved
@@ -36,6 +36,10 @@ class Learner(Protocol):
 
     def act(self, obs: dict[str, np.ndarray], step: int) -> np.ndarray:
         """The training action at agent step `step`."""
+
+    def warmup_driver(self, episode: int) -> str | None:
+        """The rule-based driver (a `scenerep.registry.RULE_BASED` name) that drives
+        episode `episode`'s steps before `policy_start_step` in place of `act`, or None."""
 
     def update_due(self, step: int) -> bool:
         """Whether `update` runs at this step (before the transition is stored)."""
@@ -81,6 +85,12 @@ class OffPolicyLearner:
         if step < self.policy_start_step:
             return self.rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
         return self.agent.act(obs, deterministic=False)
+
+    def warmup_driver(self, episode: int) -> str | None:
+        policy = self.cfg.warmup_policy
+        if policy == "rdm" or (policy == "mixed" and episode % 2 == 0):
+            return "rdm"
+        return None
 
     def update_due(self, step: int) -> bool:
         """Algorithm 1: from the end of the warm-up, every step (with `update_every` K,
@@ -144,6 +154,9 @@ class OnPolicyLearner:
         action, u, logp, value = self.agent.act_with_info(obs)
         self._pending = (u, logp, value)
         return action
+
+    def warmup_driver(self, episode: int) -> str | None:
+        return None  # no warm-up: PPO's actions are its policy's from step 0
 
     def update_due(self, step: int) -> bool:
         return False  # PPO updates once per rollout, from `store`

@@ -41,6 +41,7 @@ import torch
 
 import scenerep
 from scenerep.agents.common import NonFiniteLossError
+from scenerep.agents.rule_based import RuleBasedDriver, map_driver
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.files import git_commit
 from scenerep.scene.outcome import outcome_rates
@@ -160,6 +161,7 @@ class Trainer:
         self.counters = Counters()
         self.ckpt_dir = self.out / "checkpoints"
         self._signal: int | None = None
+        self._scene_map: tuple | None = None  # the env's lane graph and mission, once a warm-up driver needs them
         if lock is None and not self.out.exists():
             check_run_folder(self.out, resume)  # --resume of no folder: fail before creating it
         self._lock = lock if lock is not None else RunLock(self.out)
@@ -211,11 +213,15 @@ class Trainer:
                 seed = cfg.seed * EPISODES_PER_SEED + c.episodes
                 obs, info = self.env.reset(seed=seed)
                 ep_return, outcome, ep_start, actions = 0.0, None, c.step, []
-                if c.partial_episode is not None:  # resumed mid-episode
-                    obs, ep_return, ep_start, actions = self._replay(c.partial_episode, seed, obs)
-                    c.partial_episode = None
+                partial, c.partial_episode = c.partial_episode, None
+                driver = self._warmup_driver(c.episodes, partial.start_step if partial is not None else c.step)
+                if partial is not None:  # resumed mid-episode
+                    obs, info, ep_return, ep_start, actions = self._replay(partial, seed, obs, info, driver)
                 while c.step < cfg.steps:
-                    action = self.learner.act(obs, c.step)
+                    if driver is not None and c.step < self.learner.policy_start_step:
+                        action = driver.act(obs, info)
+                    else:
+                        action = self.learner.act(obs, c.step)
                     update_now = self.learner.update_due(c.step)
                     if isinstance(self.env, EnvProcess) and update_now:
                         self.env.step_async(action)  # the simulator steps while the learner updates
@@ -320,24 +326,37 @@ class Trainer:
             raise TrainingInterrupted(self.counters.step, self._signal, self.out)
         return self.counters
 
-    def _replay(self, partial: PartialEpisode, seed: int,
-                obs: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], float, int, list[np.ndarray]]:
+    def _warmup_driver(self, episode: int, start_step: int) -> RuleBasedDriver | None:
+        """The rule-based driver of episode `episode`'s warm-up steps (`Learner.warmup_driver`),
+        if it begins (at agent step `start_step`) before the learned policy takes over."""
+        name = self.learner.warmup_driver(episode) if start_step < self.learner.policy_start_step else None
+        if name is None:
+            return None
+        if self._scene_map is None:
+            self._scene_map = self.env.scene_map()
+        return map_driver(name, *self._scene_map)
+
+    def _replay(self, partial: PartialEpisode, seed: int, obs: dict[str, np.ndarray], info: dict,
+                driver: RuleBasedDriver | None) -> tuple[dict[str, np.ndarray], dict, float, int, list[np.ndarray]]:
         """Step the freshly reset env through an interrupted episode's actions, without the
-        learner; returns the observation reached, the return, the start step and the actions."""
+        learner (a warm-up `driver` sees each state again, so it resumes in the state it was
+        in); returns the observation and info reached, the return, the start step and the actions."""
         where = f"the unfinished episode of the checkpoint in {self.ckpt_dir}"
         if partial.seed != seed:
             raise ValueError(f"{where} has seed {partial.seed}, but episode {self.counters.episodes} "
                              f"of this run has seed {seed}: the checkpoint's counters are inconsistent")
         actions = [np.asarray(a, dtype=np.float32) for a in partial.actions]
         for i, action in enumerate(actions):
-            obs, _, term, trunc, _ = self.env.step(action)
+            if driver is not None and partial.start_step + i < self.learner.policy_start_step:
+                driver.act(obs, info)
+            obs, _, term, trunc, info = self.env.step(action)
             if term or trunc:  # it was under way after all of them
                 raise ValueError(f"replaying {where} ended it after {i + 1} of {len(actions)} steps: the "
                                  f"simulator is not the one that wrote the checkpoint (another version or setting)")
         if obs_digest(obs) != partial.obs_digest:
             raise ValueError(f"replaying {where} reached another observation than the interrupted run: the "
                              f"simulator is not the one that wrote the checkpoint (another version or setting)")
-        return obs, partial.ep_return, partial.start_step, actions
+        return obs, info, partial.ep_return, partial.start_step, actions
 
     def _update(self, step: int) -> dict[str, float]:
         return self._guard(step, self.learner.update, step)
