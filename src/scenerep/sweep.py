@@ -347,6 +347,11 @@ def run_sweep(sweep: Sweep, root: Path, trials: Sequence[Trial], *, address: str
             print(f"[{t.id}] done already: skipped", flush=True)
     if pending:
         os.environ.setdefault("RAY_DEDUP_LOGS", "0")  # every trial's progress lines, not "repeated 4x"
+        # Ray raises its workers' niceness by 15: beside other work on the machine (a plain
+        # `scenerep train`), trials got 7% of a core. A local Ray's trials run at the sweep's
+        # own niceness instead (`nice scenerep sweep ...` still applies); a cluster's is set
+        # where `ray start` runs.
+        os.environ.setdefault("RAY_worker_niceness", "0")
         import ray
         from ray import tune
 
