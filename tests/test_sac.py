@@ -397,3 +397,26 @@ def test_compiled_encoders_give_the_eager_losses(batches):
             assert lc[key] == pytest.approx(le[key], rel=1e-4, abs=1e-5), key
     obs = {k: torch.as_tensor(v) for k, v in random_scene(np.random.default_rng(1), CFG).items()}
     assert np.allclose(compiled.act(obs, deterministic=True), eager.act(obs, deterministic=True), atol=1e-5)
+
+
+@pytest.mark.parametrize("backup", [True, False])
+def test_backup_entropy_decides_whether_alpha_enters_the_td_target(batches, backup):
+    """With `backup_entropy` the next state's value is min Q_bar - alpha log pi (Eq. 10), so
+    it moves with alpha; without, it is min Q_bar of the same sampled action, whatever alpha."""
+    a = agent("mst", backup_entropy=backup)
+    obs = {k: v for k, v in batches[0].obs.items()}
+    with torch.no_grad():
+        h = a.encoder(obs)
+        h_bar = a.target_encoder(obs)
+        values = []
+        for alpha in (0.0, 0.5):
+            a.generator.manual_seed(7)
+            values.append(a.soft_target_value(h, h_bar, torch.tensor(alpha)))
+        a.generator.manual_seed(7)
+        a_next, logp = a.actor.sample(h, a.generator)
+        q_bar = a.target_critic(h_bar, a_next).min(0).values
+    assert torch.allclose(values[0], q_bar)
+    if backup:
+        assert torch.allclose(values[1], q_bar - 0.5 * logp)
+    else:
+        assert torch.equal(values[1], values[0])

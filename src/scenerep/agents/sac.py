@@ -92,6 +92,12 @@ class SACConfig(DictConfig):
     """Initial entropy temperature alpha_0."""
     target_entropy: float = -2.0
     """Target policy entropy for the alpha auto-tune (-|A|)."""
+    backup_entropy: bool = True
+    """Eq. 10: the TD target's next-state value includes the entropy bonus -alpha log pi.
+    False: Q counts rewards only and the bonus stays in the actor's loss (DrQ-v2's and
+    jaxrl's `backup_entropy` option). With terminal-only rewards and a safe time-out, the
+    bonus makes surviving worth alpha H / (1 - gamma) per state, above the goal's +1 while
+    alpha > 0.01: a reason to stop and wait (docs/experiments/double-merge.md)."""
     grad_clip: float = 5.0
     """Gradient-norm clip applied per optimiser (authors' value)."""
     # --- SLT (Section III-D) ---
@@ -374,10 +380,11 @@ class SACAgent:
     # ---- the named losses (also DrQ's: `agents.drq`) ---------------------------------
     def soft_target_value(self, h_next: Tensor, h_bar_next: Tensor, alpha: Tensor) -> Tensor:
         """Eq. 10's soft value of s_{t+1}: min_i Q_bar_i(h_bar_{t+1}, a') - alpha log pi(a'|h_{t+1}),
-        a' ~ pi(.|h_{t+1}): [B, 1]. Call without gradient."""
+        a' ~ pi(.|h_{t+1}) (without the alpha term if not `backup_entropy`): [B, 1]. Call
+        without gradient."""
         a_next, logp_next = self.actor.sample(h_next, self.generator)
         q_bar_next = self.target_critic(h_bar_next, a_next).min(0).values
-        return q_bar_next - alpha * logp_next
+        return q_bar_next - alpha * logp_next if self.config.backup_entropy else q_bar_next
 
     def td_target(self, batch: ReplayBatch, soft_value_B1: Tensor) -> Tensor:
         """y = r + gamma (1 - done) V_soft(s_{t+1}): [B, 1]; with n-step fields,
