@@ -18,7 +18,7 @@ from scenerep.agents.common import seeded_init
 from scenerep.agents.drq import DrQAgent
 from scenerep.agents.dt import DTAgent, DTConfig
 from scenerep.agents.ppo import PPOAgent, PPOConfig
-from scenerep.agents.rule_based import CAREFUL, RDM, DriverSettings, RandomDriver, RuleBasedDriver, map_driver
+from scenerep.agents.rule_based import MAP_DRIVERS, DriverSettings, RandomDriver, RuleBasedDriver, map_driver
 from scenerep.agents.sac import SACAgent, SACConfig
 from scenerep.models.cnn import ConvEncoder
 from scenerep.models.mst import MultiStageTransformer
@@ -58,7 +58,7 @@ PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 #: Rule-based agents -> their driver settings (`random` has none: it ignores the scene).
-RULE_BASED: dict[str, DriverSettings | None] = {"random": None, "rdm": RDM, "careful": CAREFUL}
+RULE_BASED: dict[str, DriverSettings | None] = {"random": None, **{k: s for k, (_, s) in MAP_DRIVERS.items()}}
 #: Neighbours each rule-based driver observes when evaluated (None: the state's default, 5,
 #: Table II). The careful driver sees 12: with the 5 nearest it misses cars approaching
 #: behind the ones queued beside it, and collides with them (README, calibration).

@@ -635,11 +635,14 @@ class GapAcceptanceDriver(RuleBasedDriver):
         return LANE_KEEP, max(v_cap, 0.0)
 
 
+MAP_DRIVERS: dict[str, tuple[type[RuleBasedDriver], DriverSettings]] = {
+    "rdm": (RuleBasedDriver, RDM), "careful": (GapAcceptanceDriver, CAREFUL)}
+"""The drivers that read the map (lane graph and mission): their class and settings."""
+
+
 def map_driver(name: str, lane_graph: LaneGraph, mission: Mission) -> RuleBasedDriver:
-    """Rule-based driver `name`, `rdm` or `careful`, on this lane graph and mission (the
-    drivers that read the map; `random` does not)."""
-    drivers = {"rdm": (RuleBasedDriver, RDM), "careful": (GapAcceptanceDriver, CAREFUL)}
-    if name not in drivers:
-        raise ValueError(f"{name!r} is not a driver that reads the map; those are: {', '.join(drivers)}")
-    cls, settings = drivers[name]
+    """Rule-based driver `name` (a `MAP_DRIVERS` key) on this lane graph and mission."""
+    if name not in MAP_DRIVERS:
+        raise ValueError(f"{name!r} is not a driver that reads the map; those are: {', '.join(MAP_DRIVERS)}")
+    cls, settings = MAP_DRIVERS[name]
     return cls(lane_graph, mission, settings)

@@ -3,7 +3,8 @@ two implementations, so every agent shares one loop, logging and checkpointing. 
 wraps a built agent (`scenerep.registry.build_learner` picks which by name).
 
 - `OffPolicyLearner` (SAC family: scenerep, mst*, slt-no-routes, sac-lstm, drq): random
-  warm-up actions (or the RDM driver's, `SACConfig.warmup_policy`), a replay buffer, one update per agent step after warm-up (Algorithm 1).
+  warm-up actions (or the RDM driver's, `SACConfig.warmup_policy`), a replay buffer, one
+  update per agent step after warm-up (Algorithm 1).
   The update may run while the simulator steps (`update_due` before the step).
 - `OnPolicyLearner` (ppo): stochastic actions from the start, a rollout of
   `rollout_steps` transitions, then `epochs` of PPO updates on it; the rollout is saved
