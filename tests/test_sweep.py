@@ -37,6 +37,10 @@ def test_the_paper_grids():
     assert all(t.train["steps"] == 100_000 for t in table2.trials if t.learned)
     tg = load_sweep(EXPERIMENTS / "tg_sweep.toml")
     assert sorted({t.settings["slt_horizon"] for t in tg.trials}) == [0, 3, 5, 10, 20]
+    # [train.left_turn] gives the left turn the committed runs' traffic, and only the left turn
+    assert {t.scenario: t.train.get("backend_kwargs") for t in tg.trials} == {
+        "left_turn": {"junctions": "straight"}, "roundabout_c": None}
+    assert all(t.train["steps"] == 100_000 for t in tg.trials)
     assert [t.id for t in select(table2.trials, ["agent=rdm", "scenario=left_turn"])] == ["rdm_left_turn"]
     ppo = select(table2.trials, ["agent=ppo", "scenario=left_turn", "seed=0"])
     assert len(ppo) == 1 and "init_alpha" not in ppo[0].settings  # a SAC setting is not given to PPO
@@ -52,6 +56,12 @@ def test_the_paper_grids():
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[settings]\nwidth=15\nheads=2\n", "divisible"),
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\n", "seeds must be a non-empty list"),
     ("[grid\n", "not valid TOML"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train.left_turn]\nsteps=5\n",
+     r"\[train.left_turn\] names no scenario of \[grid\]"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train.overtake]\nstep=5\n",
+     r"\[train.overtake\] has no field"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train.overtake]\nseed=5\n",
+     r"\[train.overtake\] seed is set by \[grid\]"),
 ])
 def test_bad_specs_fail_before_anything_runs(tmp_path, text, match):
     spec = tmp_path / "bad.toml"
@@ -132,3 +142,14 @@ def test_killed_sweep_resumes_unfinished_trials_and_skips_finished(tmp_path):
     steps = [int(r["step"]) for r in _rows(cut / "run")]
     assert steps == list(range(50, 301, 50))  # every row once: nothing repeated or lost
     assert (cut / "eval_test_best" / "eval.json").exists() and (cut / "eval_test_last" / "eval.json").exists()
+
+
+def test_a_scenario_table_overrides_train_for_that_scenario_only(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text("[grid]\nagents=['mst']\nscenarios=['overtake', 'left_turn']\nseeds=[0]\n"
+                    "[train]\nsteps=300\nframe_skip=3\n[train.left_turn]\nsteps=500\n"
+                    "backend_kwargs={ junctions = 'straight' }\n")
+    trials = {t.scenario: t.train for t in load_sweep(spec).trials}
+    assert trials["left_turn"]["steps"] == 500 and trials["left_turn"]["backend_kwargs"] == {"junctions": "straight"}
+    assert trials["overtake"]["steps"] == 300 and "backend_kwargs" not in trials["overtake"]
+    assert trials["left_turn"]["frame_skip"] == trials["overtake"]["frame_skip"] == 3

@@ -16,7 +16,8 @@ A spec (see experiments/*.toml):
     name = "smoke"
     [grid]       agents, scenarios, seeds (lists)
     [[variants]] name + settings (optional: another axis of the grid)
-    [train]      TrainConfig fields of every trial (steps, frame_skip, backend, backend_kwargs, ...)
+    [train]      TrainConfig fields of every trial (steps, frame_skip, backend, backend_kwargs, ...);
+                 [train.<scenario>] for one scenario only (its traffic, say), over [train]
     [settings]   agent settings applied to every agent whose config has the field;
                  [settings.<agent>] for one agent only
     [evaluate]   checkpoints (best, last), split, episodes
@@ -136,13 +137,21 @@ def load_sweep(path: str | Path) -> Sweep:
         if any(not n for n in names) or len(set(names)) != len(names):
             raise ValueError(f"{path}: every [[variants]] needs a unique name, got {names}")
     train = dict(spec.get("train") or {})
-    for key in ("agent", "scenario", "seed"):
-        if key in train:
-            raise ValueError(f"{path}: [train] {key} is set by [grid]")
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    bad = sorted(set(train) - train_fields)
-    if bad:
-        raise ValueError(f"{path}: [train] has no field(s) {bad}; valid: {', '.join(sorted(train_fields))}")
+    # A table under [train] named after a scenario holds that scenario's own fields; a dict
+    # valued TrainConfig field (backend_kwargs, raster) is a field, not a scenario.
+    per_scenario = {k: train.pop(k) for k in list(train) if isinstance(train[k], dict) and k not in train_fields}
+    for name in per_scenario:
+        if name not in scenarios:
+            raise ValueError(f"{path}: [train.{name}] names no scenario of [grid] scenarios {scenarios} "
+                             f"and is no [train] field")
+    for where, fields_ in (("[train]", train), *((f"[train.{k}]", v) for k, v in per_scenario.items())):
+        for key in ("agent", "scenario", "seed"):
+            if key in fields_:
+                raise ValueError(f"{path}: {where} {key} is set by [grid]")
+        bad = sorted(set(fields_) - train_fields)
+        if bad:
+            raise ValueError(f"{path}: {where} has no field(s) {bad}; valid: {', '.join(sorted(train_fields))}")
     settings = dict(spec.get("settings") or {})
     per_agent = {k: settings.pop(k) for k in list(settings) if isinstance(settings[k], dict)}
     known = {f.name for cls in CONFIG_CLASSES for f in dataclasses.fields(cls)}
@@ -177,7 +186,8 @@ def load_sweep(path: str | Path) -> Sweep:
                         if missing:
                             raise ValueError(f"{path}: [settings.{agent}] has no field(s) {missing}")
                     trial = Trial(trial_id, agent, scenario, seed, variant,
-                                  {**train, "agent": agent, "scenario": scenario, "seed": seed}, own, evaluate)
+                                  {**train, **per_scenario.get(scenario, {}), "agent": agent, "scenario": scenario,
+                                   "seed": seed}, own, evaluate)
                     if trial.learned:
                         trial_configs(trial)  # a bad value fails now, not hours into the sweep
                     trials.append(trial)
