@@ -67,6 +67,20 @@ def test_labels_name_the_settings_that_differ(tmp_path):
         plot_progress([a, b], tmp_path / "f.png", labels=["x"])
 
 
+def test_labels_leave_out_slt_settings_of_an_agent_without_slt(tmp_path):
+    import json
+
+    from scenerep.analysis.curves import run_labels
+
+    a, b = _run(tmp_path, "a"), _run(tmp_path, "b")
+    _config(a, slt_horizon=3)  # mst: carries the field, has no SLT
+    _config(b, slt_horizon=10)
+    cfg = json.loads((b / "config.json").read_text())
+    cfg["train"]["agent"] = "scenerep-authors"
+    (b / "config.json").write_text(json.dumps(cfg))
+    assert run_labels([a, b]) == ["mst left_turn s0", "scenerep-authors left_turn s0 slt_horizon=10"]
+
+
 def test_window_table_compares_runs_at_equal_steps(tmp_path):
     from scenerep.analysis.curves import run_labels, window_table
 

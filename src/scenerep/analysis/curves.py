@@ -40,7 +40,10 @@ def run_labels(runs: list[Path]) -> list[str]:
     """One legend label per run: agent, scenario and seed, plus every setting whose value
     differs between the plotted runs (so two mst runs differing in `init_alpha` are told
     apart; a setting missing from an older run's config is not counted). A run without
-    config.json is labelled by its folder name."""
+    config.json is labelled by its folder name. The SLT's settings (`slt_*`) are not shown
+    for an agent without an SLT: its config carries them, but they do nothing there."""
+    from scenerep.registry import PRESETS  # lazy: the registry imports the whole stack
+
     settings = [run_settings(r) for r in runs]
     differing = differing_settings(settings)
     labels = []
@@ -48,7 +51,8 @@ def run_labels(runs: list[Path]) -> list[str]:
         if not s:
             labels.append(Path(run).name)
             continue
-        extra = " ".join(f"{k}={s[k]}" for k in differing if k in s)
+        inert = "slt_" if not PRESETS.get(str(s["agent"]), {}).get("use_slt", False) else None
+        extra = " ".join(f"{k}={s[k]}" for k in differing if k in s and not (inert and k.startswith(inert)))
         labels.append(" ".join(x for x in (f"{s['agent']} {s['scenario']} s{s['seed']}", extra) if x))
     return labels
 
