@@ -51,8 +51,8 @@ def run_labels(runs: list[Path]) -> list[str]:
         if not s:
             labels.append(Path(run).name)
             continue
-        inert = "slt_" if not PRESETS.get(str(s["agent"]), {}).get("use_slt", False) else None
-        extra = " ".join(f"{k}={s[k]}" for k in differing if k in s and not (inert and k.startswith(inert)))
+        has_slt = PRESETS.get(str(s["agent"]), {}).get("use_slt", False)
+        extra = " ".join(f"{k}={s[k]}" for k in differing if k in s and (has_slt or not k.startswith("slt_")))
         labels.append(" ".join(x for x in (f"{s['agent']} {s['scenario']} s{s['seed']}", extra) if x))
     return labels
 
