@@ -1,6 +1,7 @@
 """The results page (results.md), generated at build time (mkdocs-gen-files runs this
 script) from the headline table in README.md: the block `scenerep report ... --readme
 README.md` writes between its markers (`scenerep.analysis.report.README_BEGIN` / `_END`),
+and the SLT question's block beside it (`SLT_README_BEGIN` / `_END`),
 so the manual and the README show the same numbers. Links into results/ (outside the
 manual) become code spans."""
 
@@ -18,13 +19,22 @@ PAGE = "results.md"
 
 def results_markdown(readme: str) -> str:
     """The page, from the README's text."""
-    from scenerep.analysis.report import README_BEGIN, README_END
+    from scenerep.analysis.report import README_BEGIN, README_END, SLT_README_BEGIN, SLT_README_END
 
     if README_BEGIN not in readme or README_END not in readme:
         raise SystemExit("README.md has no generated report block (scenerep report --readme README.md writes it)")
-    block = readme[readme.index(README_BEGIN) + len(README_BEGIN):readme.index(README_END)].strip()
-    block = re.sub(r"\[([^\]]+)\]\((results/[^)]+)\)", r"`\2`", block)  # no links outside the manual
-    block = block.replace("\n#### ", "\n## ")
+
+    def between(begin: str, end: str) -> str:
+        block = readme[readme.index(begin) + len(begin):readme.index(end)].strip()
+        block = re.sub(r"\[([^\]]+)\]\((results/[^)]+)\)", r"`\2`", block)  # no links outside the manual
+        return block.replace("\n#### ", "\n## ")
+
+    block = between(README_BEGIN, README_END)
+    if SLT_README_BEGIN in readme and SLT_README_END in readme:  # the SLT question's block, one level down
+        slt = between(SLT_README_BEGIN, SLT_README_END).replace("\n## ", "\n### ")
+        block += ("\n\n## Does the SLT help?\n\nEvery setting of the MST agent with the SLT and without it, "
+                  "as the README shows them ([The SLT setting](experiments/slt.md): what each changes).\n\n"
+                  + slt)
     return "\n".join([
         "# Current results (Table III)",
         "",

@@ -365,3 +365,52 @@ def test_the_papers_order_is_checked_pair_by_pair_with_the_intervals(tmp_path):
     block = readme_block(summary.path.read_text(), "results/report")
     assert "**highway**: 1 of 3 pairs in the paper's order, 1 of them resolved; 1 resolved against it" in block
     assert "left_turn: `scenerep` 20 [11, 33] below `mst` 90 [79, 96] (paper 94 > 88)" in block
+
+
+def test_the_slt_question_compares_settings_with_and_without_the_slt(tmp_path):
+    from scenerep.analysis.report import SLT_README_BEGIN, SLT_README_END, slt_readme_block, update_readme
+
+    root = tmp_path / "runs"
+    for seed, (best, last) in enumerate(((40, 35), (30, 25))):
+        run = _run(root, "scenerep", "left_turn", seed)
+        _evaluate(run, best)
+        _evaluate(run, last, which="last")
+        cfg = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**cfg, "git_commit": "abcdef0123456789"}))
+    for seed, best in enumerate((45, 41)):
+        _evaluate(_run(root, "mst", "left_turn", seed), best)  # no last checkpoint evaluated
+    for seed, best in enumerate((20, 30)):  # 10 and 15 of 20 episodes
+        _evaluate(_run(root, "scenerep-authors", "left_turn", seed, slt_target="momentum", slt_horizon=10,
+                       augment=False, slt_target_augment=False), best // 2, episodes=20)  # as its config says
+    _evaluate(_run(root, "mst", "roundabout_a", 0), 40)  # no SLT run there: no table
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+    rows = {r["method"]: r for r in _rows(tmp_path / "report" / "slt_question.csv")}
+    assert set(rows) == {"scenerep", "mst", "scenerep-authors"} and {r["scenario"] for r in rows.values()} == {
+        "left_turn"}
+    sr, ms, au = rows["scenerep"], rows["mst"], rows["scenerep-authors"]
+    assert sr["slt"] == "True" and sr["slt_target"] == "online" and sr["slt_horizon"] == "3"
+    assert float(sr["best_success_mean"]) == pytest.approx(70) and float(sr["last_success_mean"]) == pytest.approx(60)
+    assert sr["commits"] == "abcdef0" and ms["commits"] == ""  # config.json's git_commit, short
+    assert ms["slt"] == "False" and ms["last_seeds"] == "" and float(ms["best_success_mean"]) == pytest.approx(86)
+    # the authors' preset: momentum targets, T_G 10, neither view rotated
+    assert (au["slt_target"], au["slt_horizon"], au["augment"], au["slt_target_augment"]) == (
+        "momentum", "10", "False", "False")
+    md = summary.path.read_text()
+    verdict = next(line for line in md.splitlines() if line.startswith("**Verdict"))
+    # the highest SLT mean (scenerep 70) against mst 86: 16 points below, the pooled intervals
+    assert "`scenerep` 70 ± 14" in verdict and "16 points below the best without it, `mst` 86 ± 6" in verdict
+    lo_s, hi_s = wilson_interval(70, 100)
+    lo_m, hi_m = wilson_interval(86, 100)
+    assert ("are disjoint" in verdict) == (hi_s < lo_m or hi_m < lo_s)
+    assert "The paper: Proposed 94, MST 88." in verdict
+    assert "### roundabout_a" not in md.split("## The SLT question")[1].split("\n## ")[0]
+    # the README's own block: replaced between its markers, the main block beside it untouched
+    from scenerep.analysis.report import README_BEGIN, README_END, readme_block
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{README_BEGIN}\nOLD TABLE\n{README_END}\ntext\n{SLT_README_BEGIN}\nSTALE\n{SLT_README_END}\nend\n")
+    update_readme(readme, readme_block(md, "results/report"), slt_readme_block(md))
+    text = readme.read_text()
+    assert "STALE" not in text and "OLD TABLE" not in text and "#### left_turn (highway backend)" in text
+    assert text.index(SLT_README_BEGIN) > text.index("\ntext\n") and text.endswith(f"{SLT_README_END}\nend\n")
+    assert "No scenario has evaluated runs both with" in slt_readme_block("# Results report\n\n## Table III\n")

@@ -67,13 +67,19 @@ AGENT_ORDER = ("random", "rdm", "careful", "ppo", "sac-lstm", "drq", "dt", "mst"
 ABLATIONS = ("mst-no-ego-routes", "slt-no-routes", "mst-no-routes")
 #: Table V's columns in the paper's order (Proposed, MST, Ego, N-SLT, N, SAC).
 TABLE5_AGENTS = ("scenerep", "mst", "mst-no-ego-routes", "slt-no-routes", "mst-no-routes", "sac-lstm")
+#: The paper's headline comparison (its Tables III and V: Proposed against MST): the MST
+#: agent with the SLT (any preset that has one) and without it.
+SLT_QUESTION_AGENTS = ("mst", "scenerep", "scenerep-authors")
+#: The SLT settings a row of that comparison shows (agents without the SLT show none).
+SLT_COLUMNS = (("slt_target", "targets"), ("slt_horizon", "T_G"), ("augment", "rotation"),
+               ("slt_target_augment", "target rotation"))
 #: Folders that hold no eval.json or run folder of their own (walking them is slow).
 _SKIP_DIRS = {"trajectories", "videos", "tensorboard", "checkpoints", "__pycache__"}
 _RATE_NAMES = {"success_rate": "success", "collision_rate": "collision", "stagnation_rate": "stagnation"}
 #: The files a report writes: removed from REPORT first, so no stale figure stays behind.
 _OUTPUT_GLOBS = ("report.md", "table3_*.csv", "table4_*.csv", "table5_*.csv", "tg_*.csv", "tg_*.png",
-                 "curves_*.png", "curves_*.csv", "aggregate_*.csv", "runs.csv", "skipped.csv", "duplicates.csv",
-                 "plan_*.csv", "ordering_*.csv")
+                 "curves_*.png", "curves_*.csv", "aggregate_*.csv", "slt_question.csv", "runs.csv", "skipped.csv",
+                 "duplicates.csv", "plan_*.csv", "ordering_*.csv")
 
 
 # ----------------------------------------------------------------------------- reading
@@ -102,6 +108,7 @@ class RunInfo:
     weights: list[str]
     evaluations: list[SeedResult] = field(default_factory=list)
     method: str = ""
+    commit: str | None = None  # config.json's git_commit: the code that trained it
 
     @property
     def has_curve(self) -> bool:
@@ -180,7 +187,8 @@ def _read_run(path: Path, files: set[str]) -> RunInfo | Problem | None:
     return RunInfo(path=path, agent=train["agent"], scenario=train["scenario"],
                    backend=str(env.get("backend") or settings.get("backend", "highway")), seed=train["seed"],
                    settings=settings, traffic=_traffic(env.get("backend_kwargs", train.get("backend_kwargs"))),
-                   steps=max(steps), progress=progress, weights=_weights(path))
+                   steps=max(steps), progress=progress, weights=_weights(path),
+                   commit=config.get("git_commit") if isinstance(config.get("git_commit"), str) else None)
 
 
 def _check_summary(summary: Any) -> str | None:
@@ -630,6 +638,13 @@ def _method_order(methods: dict[str, str]) -> list[str]:
     return sorted(methods, key=lambda m: (rank.get(methods[m], len(rank)), methods[m], m != methods[m], m))
 
 
+def _has_slt(agent: str) -> bool:
+    """Whether a preset trains the SLT (the sequential latent Transformer's predictive loss)."""
+    from scenerep.registry import PRESETS
+
+    return bool(PRESETS.get(agent, {}).get("use_slt"))
+
+
 class _Report:
     """Builds report.md section by section from what `discover` found."""
 
@@ -904,17 +919,18 @@ class _Report:
         self.add(f"CSV: `{name}`.", "")
 
     def tg(self) -> None:
-        """Test success against the SLT horizon T_G (the paper's T_G figure), where scenerep
-        runs differing in `slt_horizon` were evaluated; one line per scenario and the other
-        settings that tell the runs apart."""
+        """Test success against the SLT horizon T_G (the paper's T_G figure), where runs of an
+        agent with the SLT (scenerep, scenerep-authors) differing in `slt_horizon` were
+        evaluated; one line per scenario, agent and the other settings that tell its runs apart."""
         series: dict[tuple, dict[int, Cell]] = {}
-        others = [k for k in self.found.differing.get("scenerep", []) if k != "slt_horizon"]
         for c in self.cells.values():
-            if c.key["agent"] != "scenerep" or c.key["checkpoint"] != self.checkpoint:
+            agent = str(c.key["agent"])
+            if not _has_slt(agent) or c.key["checkpoint"] != self.checkpoint:
                 continue
+            others = [k for k in self.found.differing.get(agent, []) if k != "slt_horizon"]
             s = {**c.results[0].settings, **self.found.traffic[c.results[0].path]}
             if "slt_horizon" in s:
-                rest = tuple(repr(s.get(k)) for k in others)  # the same other settings: one line
+                rest = (agent, *(repr(s.get(k)) for k in others))  # the same agent and other settings: one line
                 series.setdefault((c.key["backend"], c.key["scenario"], rest), {})[int(s["slt_horizon"])] = c
         series = {k: v for k, v in series.items() if len(v) >= 2}
         if not series:
@@ -931,7 +947,7 @@ class _Report:
             xs = sorted(points)
             means = [100 * points[x].rates["success_rate"][0] for x in xs]
             stds = [100 * (points[x].rates["success_rate"][1] or 0.0) for x in xs]
-            label = f"line {i + 1}: {scenario} ({backend})"
+            label = f"line {i + 1}: {scenario} ({backend}), {_[0]}"
             ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=label)
             for x in xs:
                 c = points[x]
@@ -953,10 +969,99 @@ class _Report:
                                            "success_mean", "success_std"], rows_csv)
         self.add("## Test success vs the SLT horizon T_G", "",
                  f"The paper's T_G figure (it tries T_G = 0, 3, 5, 10, 20; Table II's is 3; its numbers are not "
-                 f"in the tex). Mean ± std over seeds of scenerep's {self.split} success ({self.checkpoint} "
-                 "checkpoint), one line per scenario and setting of the other options that differ.", "",
+                 f"in the tex). Mean ± std over seeds of the {self.split} success ({self.checkpoint} "
+                 "checkpoint) of an agent with the SLT, one line per scenario, agent and setting of the other "
+                 "options that differ.", "",
                  _md(["line", "scenario", "backend", "T_G", "method", "seeds", "success %"], rows), "",
                  "![test success vs T_G](tg_success.png)", "", f"CSV: `{name}`.", "")
+
+    def slt_question(self) -> None:
+        """With the SLT and without it (the paper's Proposed against MST): per scenario where
+        both were evaluated, each setting's success at the main and the other checkpoint, its
+        SLT settings, seeds and the commits that trained it; then one line comparing the
+        best-measured setting with the SLT against the best without it."""
+        run_of = {r.path: run for run in self.found.runs for r in run.evaluations}
+        rows_csv, blocks = [], []
+        for backend in self.backends:
+            main, other = self.table_cells(backend, self.checkpoint), self.table_cells(backend, self.other)
+            both = {**other, **main}
+            for s in _scenario_order({sc for (_, sc), c in both.items() if c.key["agent"] in SLT_QUESTION_AGENTS}):
+                methods = {m: str(c.key["agent"]) for (m, sc), c in both.items()
+                           if sc == s and c.key["agent"] in SLT_QUESTION_AGENTS}
+                if len({_has_slt(a) for a in methods.values()}) < 2:
+                    continue  # one side only: nothing to compare
+                rows, ranked = [], []
+                for m in _method_order(methods):
+                    a, b = main.get((m, s)), other.get((m, s))
+                    first = a or b
+                    st = first.results[0].settings
+                    slt = (", ".join(f"{label} {st.get(k)}" for k, label in SLT_COLUMNS if k != "augment")
+                           if _has_slt(methods[m]) else "none")
+                    commits = sorted({run_of[r.path].commit[:7] for c in (a, b) if c for r in c.results
+                                      if r.path in run_of and run_of[r.path].commit})
+                    rows.append([f"`{m}`", slt, str(st.get("augment")), str(st.get("n_step", 1)),
+                                 _seeds_text(a) if a else "–",
+                                 f"**{_pm(*a.rates['success_rate'])}** {_interval(a.wilson)}" if a else "–",
+                                 f"{_pm(*b.rates['success_rate'])} {_interval(b.wilson)}" if b else "–",
+                                 " ".join(commits) or "–"])
+                    rows_csv.append([backend, s, m, methods[m], _has_slt(methods[m]), st.get("slt_target"),
+                                     st.get("slt_horizon"), st.get("augment"), st.get("slt_target_augment"),
+                                     st.get("n_step", 1), a.seeds if a else None,
+                                     *(_rate_columns(a, ("success_rate",)) if a else [None, None]),
+                                     *(_pct_pair(a.wilson) if a else [None, None]), b.seeds if b else None,
+                                     *(_rate_columns(b, ("success_rate",)) if b else [None, None]),
+                                     " ".join(commits)])
+                    if a:
+                        ranked.append((m, methods[m], a))
+                blocks.append((backend, s, rows, self._slt_verdict(s, ranked)))
+        if not blocks:
+            return
+        self.add("## The SLT question: with the SLT and without it", "",
+                 "The paper's headline claim: the SLT lifts the MST agent (Proposed 94 against MST 88% on the "
+                 "left turn). Every setting of the MST agents with the SLT (`scenerep`, `scenerep-authors`) and "
+                 f"without it (`mst`), on each scenario where both were evaluated: {self.split} success % at the "
+                 f"**{self.checkpoint}** and the {self.other} checkpoints (mean ± std over seeds, the Wilson "
+                 "interval over the pooled episodes), the SLT's targets, horizon T_G and target rotation, the "
+                 "critic's rotation, the n-step return, and the commits that trained the runs.", "")
+        for backend, s, rows, verdict in blocks:
+            self.add(f"### {s} ({backend} backend)", "",
+                     _md(["method", "SLT", "rotation", "n-step", "seeds", f"{self.checkpoint} success %",
+                          f"{self.other} success %", "commits"], rows), "", verdict, "")
+        name = self.csv("slt_question.csv",
+                        ["backend", "scenario", "method", "agent", "slt", "slt_target", "slt_horizon", "augment",
+                         "slt_target_augment", "n_step", f"{self.checkpoint}_seeds",
+                         f"{self.checkpoint}_success_mean", f"{self.checkpoint}_success_std",
+                         f"{self.checkpoint}_success_wilson_lo", f"{self.checkpoint}_success_wilson_hi",
+                         f"{self.other}_seeds", f"{self.other}_success_mean", f"{self.other}_success_std",
+                         "commits"], rows_csv)
+        self.add(f"CSV (percent): `{name}`.", "")
+
+    def _slt_verdict(self, scenario: str, ranked: list[tuple[str, str, Cell]]) -> str:
+        """One sentence: the highest mean success with the SLT against the highest without,
+        among the settings with the most seeds' worth (two or more where both sides have
+        them), and whether their Wilson intervals are disjoint."""
+        def pick(slt: bool) -> tuple[str, Cell] | None:
+            side = [(m, c) for m, a, c in ranked if _has_slt(a) == slt]
+            several = [(m, c) for m, c in side if c.seeds >= 2]
+            side = several or side
+            return max(side, key=lambda mc: mc[1].rates["success_rate"][0]) if side else None
+
+        w, wo = pick(True), pick(False)
+        if w is None or wo is None:
+            return f"No setting on one side has a {self.checkpoint}-checkpoint evaluation."
+        seeds = "two seeds or more" if w[1].seeds >= 2 and wo[1].seeds >= 2 else "any seed count"
+        (m1, c1), (m2, c2) = w, wo
+        d = 100 * (c1.rates["success_rate"][0] - c2.rates["success_rate"][0])
+        gap = f"{abs(d):.0f} points {'above' if d > 0 else 'below'}" if round(d) else "level with"
+        disjoint = c1.wilson[1] < c2.wilson[0] or c2.wilson[1] < c1.wilson[0]
+        _, p1 = _paper_cell(self.paper, "test_results", "scenerep", scenario)
+        _, p2 = _paper_cell(self.paper, "test_results", "mst", scenario)
+        paper = f" The paper: Proposed {p1['success']}, MST {p2['success']}." if p1 and p2 else ""
+        return (f"**Verdict ({self.checkpoint} checkpoint, settings with {seeds}):** the best setting with the "
+                f"SLT, `{m1}` {_pm(*c1.rates['success_rate'])} {_interval(c1.wilson)} ({_seeds_text(c1)}), is "
+                f"{gap} the best without it, `{m2}` {_pm(*c2.rates['success_rate'])} "
+                f"{_interval(c2.wilson)} ({_seeds_text(c2)}); the intervals "
+                f"{'are disjoint' if disjoint else 'overlap, so the difference is not resolved'}.{paper}")
 
     def curves(self) -> None:
         """Training success per scenario (Fig. 8): mean and standard error over seeds of each
@@ -1210,6 +1315,7 @@ class _Report:
         self.table4()
         self.table5()
         self.tg()
+        self.slt_question()
         self.curves()
         self.aggregate()
         self.plan()
@@ -1266,11 +1372,33 @@ def readme_block(report_md: str, report_dir: str, plans: list[str] | None = None
                       f"[{report_dir}/report.md]({report_dir}/report.md)).", "", body, "", README_END])
 
 
-def update_readme(readme: Path, block: str) -> None:
-    """Replace the README's generated block (between the markers) with `block`."""
+SLT_README_BEGIN = "<!-- scenerep report: the SLT question; generated, do not edit -->"
+SLT_README_END = "<!-- end of the SLT question -->"
+SLT_TITLE = "## The SLT question"
+
+
+def slt_readme_block(report_md: str) -> str:
+    """The report's SLT-question section (its tables and verdicts), for the README's own
+    block; a line saying there is none where no scenario has runs with and without the SLT."""
+    if SLT_TITLE not in report_md:
+        body = "No scenario has evaluated runs both with the SLT and without it."
+    else:
+        start = report_md.index(SLT_TITLE)
+        end = report_md.find("\n## ", start + 1)
+        body = report_md[start:end if end >= 0 else None].strip().split("\n", 1)[1].strip().replace("### ", "#### ")
+    return "\n".join([SLT_README_BEGIN, "", body, "", SLT_README_END])
+
+
+def update_readme(readme: Path, block: str, slt_block: str | None = None) -> None:
+    """Replace the README's generated block (between the markers) with `block`, and its
+    SLT-question block with `slt_block` where the README has those markers."""
     text = readme.read_text()
     if README_BEGIN not in text or README_END not in text:
         raise ValueError(f"{readme} has no generated report block: add the two lines\n{README_BEGIN}\n{README_END}\n"
                          f"where the table belongs")
     a, b = text.index(README_BEGIN), text.index(README_END) + len(README_END)
-    readme.write_text(text[:a] + block + text[b:])
+    text = text[:a] + block + text[b:]
+    if slt_block is not None and SLT_README_BEGIN in text and SLT_README_END in text:
+        a, b = text.index(SLT_README_BEGIN), text.index(SLT_README_END) + len(SLT_README_END)
+        text = text[:a] + slt_block + text[b:]
+    readme.write_text(text)

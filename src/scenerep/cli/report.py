@@ -20,10 +20,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     print(f"{summary.cells} cells, {summary.runs} runs, {summary.skipped} skipped, "
           f"{summary.duplicates} duplicates set aside")
     if args.readme:
-        from scenerep.analysis.report import readme_block, update_readme
+        from scenerep.analysis.report import readme_block, slt_readme_block, update_readme
 
-        update_readme(Path(args.readme), readme_block(Path(summary.path).read_text(), args.out, args.plan))
-        print(f"updated the generated table in {args.readme}")
+        report_md = Path(summary.path).read_text()
+        update_readme(Path(args.readme), readme_block(report_md, args.out, args.plan), slt_readme_block(report_md))
+        print(f"updated the generated tables in {args.readme}")
     return 0
 
 
@@ -43,6 +44,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="a sweep spec (TOML, repeatable): list its cells' seeds done, stopped early and missing, "
                         "and the CPU-hours the rest needs")
     p.add_argument("--readme", default=None, metavar="FILE",
-                   help="also put the main Table III into FILE between its generated-block markers (README.md)")
+                   help="also put the main Table III into FILE between its generated-block markers (README.md), and "
+                        "the SLT question's tables where FILE has that block's markers")
     p.set_defaults(func=cmd_report)
     return p
