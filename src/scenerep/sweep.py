@@ -329,7 +329,7 @@ def plan(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> str:
     hours, rates = estimate_hours(root, sweep, trials)
     unknown = sorted({t.agent for t in trials if t.learned and t.agent not in rates})
     lines.append(f"expected: {hours:.1f} CPU-hours of training at steps/s " +
-                 (", ".join(f"{a} {r:.0f}" for a, r in sorted(rates.items())) or "(none measured)") +
+                 (", ".join(f"{a} {r:.3g}" for a, r in sorted(rates.items())) or "(none measured)") +
                  (f"; no steps/s known for {', '.join(unknown)} (add [estimate] steps_per_s)" if unknown else ""))
     return "\n".join(lines)
 
