@@ -139,6 +139,11 @@ def test_variants_ablations_tg_and_the_aggregate(tmp_path):
     tg = _rows(tmp_path / "report" / "tg_success.csv")
     assert [(r["slt_horizon"], float(r["success_mean"])) for r in tg] == [("3", 70.0), ("5", 80.0)]
     assert (tmp_path / "report" / "tg_success.png").exists()
+    from scenerep.analysis.report import slt_readme_block
+
+    block = slt_readme_block(md, "results/report")  # the SLT question, then the T_G figure linked into the report
+    assert block.index("#### left_turn (highway backend)") < block.index("#### Test success vs the SLT horizon T_G")
+    assert "](results/report/tg_success.png)" in block and "CSV: " not in block
     curve = [r for r in _rows(tmp_path / "report" / "curves_highway_left_turn.csv") if r["method"] == "mst"]
     # mst's seeds log 0.2 and 0.4: mean 0.3, standard error std / sqrt(2) = 0.1
     assert float(curve[0]["success_mean"]) == pytest.approx(0.3) and float(curve[0]["success_se"]) == pytest.approx(0.1)
@@ -414,3 +419,17 @@ def test_the_slt_question_compares_settings_with_and_without_the_slt(tmp_path):
     assert "STALE" not in text and "OLD TABLE" not in text and "#### left_turn (highway backend)" in text
     assert text.index(SLT_README_BEGIN) > text.index("\ntext\n") and text.endswith(f"{SLT_README_END}\nend\n")
     assert "No scenario has evaluated runs both with" in slt_readme_block("# Results report\n\n## Table III\n")
+
+
+def test_each_agent_with_the_slt_gets_its_own_tg_line(tmp_path):
+    root = tmp_path / "runs"
+    authors = dict(slt_target="momentum", augment=False, slt_target_augment=False)  # as its config says
+    for horizon, successes in ((3, 30), (10, 40)):
+        _evaluate(_run(root, "scenerep-authors", "roundabout_c", 0, slt_horizon=horizon, **authors), successes)
+        _evaluate(_run(root, "scenerep", "roundabout_c", 0, slt_horizon=horizon), successes - 20)
+    _evaluate(_run(root, "mst", "roundabout_c", 0), 5)  # no SLT: no T_G line
+    build_report([root], tmp_path / "report", reps=REPS)
+    lines: dict[str, list[tuple[str, float]]] = {}
+    for r in _rows(tmp_path / "report" / "tg_success.csv"):
+        lines.setdefault(r["method"].split(" ")[0], []).append((r["slt_horizon"], float(r["success_mean"])))
+    assert lines == {"scenerep": [("3", 20.0), ("10", 40.0)], "scenerep-authors": [("3", 60.0), ("10", 80.0)]}

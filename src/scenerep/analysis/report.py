@@ -29,6 +29,7 @@ import csv
 import json
 import math
 import os
+import re
 import statistics
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -73,6 +74,9 @@ SLT_QUESTION_AGENTS = ("mst", "scenerep", "scenerep-authors")
 #: The SLT settings a row of that comparison shows (agents without the SLT show none).
 SLT_COLUMNS = (("slt_target", "targets"), ("slt_horizon", "T_G"), ("augment", "rotation"),
                ("slt_target_augment", "target rotation"))
+#: Titles of report.md's sections that the README's SLT block copies.
+SLT_TITLE = "## The SLT question"
+TG_TITLE = "## Test success vs the SLT horizon T_G"
 #: Folders that hold no eval.json or run folder of their own (walking them is slow).
 _SKIP_DIRS = {"trajectories", "videos", "tensorboard", "checkpoints", "__pycache__"}
 _RATE_NAMES = {"success_rate": "success", "collision_rate": "collision", "stagnation_rate": "stagnation"}
@@ -967,7 +971,7 @@ class _Report:
         self.files.append(png)
         name = self.csv("tg_success.csv", ["line", "backend", "scenario", "slt_horizon", "method", "seeds",
                                            "success_mean", "success_std"], rows_csv)
-        self.add("## Test success vs the SLT horizon T_G", "",
+        self.add(TG_TITLE, "",
                  f"The paper's T_G figure (it tries T_G = 0, 3, 5, 10, 20; Table II's is 3; its numbers are not "
                  f"in the tex). Mean ± std over seeds of the {self.split} success ({self.checkpoint} "
                  "checkpoint) of an agent with the SLT, one line per scenario, agent and setting of the other "
@@ -1016,7 +1020,7 @@ class _Report:
                 blocks.append((backend, s, rows, self._slt_verdict(s, ranked)))
         if not blocks:
             return
-        self.add("## The SLT question: with the SLT and without it", "",
+        self.add(f"{SLT_TITLE}: with the SLT and without it", "",
                  "The paper's headline claim: the SLT lifts the MST agent (Proposed 94 against MST 88% on the "
                  "left turn). Every setting of the MST agents with the SLT (`scenerep`, `scenerep-authors`) and "
                  f"without it (`mst`), on each scenario where both were evaluated: {self.split} success % at the "
@@ -1374,19 +1378,29 @@ def readme_block(report_md: str, report_dir: str, plans: list[str] | None = None
 
 SLT_README_BEGIN = "<!-- scenerep report: the SLT question; generated, do not edit -->"
 SLT_README_END = "<!-- end of the SLT question -->"
-SLT_TITLE = "## The SLT question"
 
 
-def slt_readme_block(report_md: str) -> str:
-    """The report's SLT-question section (its tables and verdicts), for the README's own
-    block; a line saying there is none where no scenario has runs with and without the SLT."""
-    if SLT_TITLE not in report_md:
-        body = "No scenario has evaluated runs both with the SLT and without it."
-    else:
-        start = report_md.index(SLT_TITLE)
-        end = report_md.find("\n## ", start + 1)
-        body = report_md[start:end if end >= 0 else None].strip().split("\n", 1)[1].strip().replace("### ", "#### ")
-    return "\n".join([SLT_README_BEGIN, "", body, "", SLT_README_END])
+def _section(report_md: str, title: str) -> str | None:
+    """A `## ` section of report.md without its title line, or None where it has none."""
+    if title not in report_md:
+        return None
+    start = report_md.index(title)
+    end = report_md.find("\n## ", start + 1)
+    return report_md[start:end if end >= 0 else None].strip().split("\n", 1)[1].strip()
+
+
+def slt_readme_block(report_md: str, report_dir: str = "results/report") -> str:
+    """The report's SLT-question section (its tables and verdicts) and, where it has one,
+    its T_G figure, for the README's own block (figures linked into `report_dir`); a line
+    saying there is none where no scenario has runs with and without the SLT."""
+    body = _section(report_md, SLT_TITLE)
+    parts = [body.replace("### ", "#### ") if body else
+             "No scenario has evaluated runs both with the SLT and without it."]
+    tg = _section(report_md, TG_TITLE)
+    if tg:
+        tg = re.sub(r"\]\((tg_[^)]+\.png)\)", lambda m: f"]({report_dir}/{m.group(1)})", tg)
+        parts.append("#### Test success vs the SLT horizon T_G\n\n" + tg.split("\n\nCSV: ")[0])
+    return "\n".join([SLT_README_BEGIN, "", "\n\n".join(parts), "", SLT_README_END])
 
 
 def update_readme(readme: Path, block: str, slt_block: str | None = None) -> None:

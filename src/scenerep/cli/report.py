@@ -23,7 +23,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         from scenerep.analysis.report import readme_block, slt_readme_block, update_readme
 
         report_md = Path(summary.path).read_text()
-        update_readme(Path(args.readme), readme_block(report_md, args.out, args.plan), slt_readme_block(report_md))
+        update_readme(Path(args.readme), readme_block(report_md, args.out, args.plan), slt_readme_block(report_md, args.out))
         print(f"updated the generated tables in {args.readme}")
     return 0
 
@@ -45,6 +45,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                         "and the CPU-hours the rest needs")
     p.add_argument("--readme", default=None, metavar="FILE",
                    help="also put the main Table III into FILE between its generated-block markers (README.md), and "
-                        "the SLT question's tables where FILE has that block's markers")
+                        "the SLT question's tables and T_G figure where FILE has that block's markers")
     p.set_defaults(func=cmd_report)
     return p
