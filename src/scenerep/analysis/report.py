@@ -71,9 +71,9 @@ TABLE5_AGENTS = ("scenerep", "mst", "mst-no-ego-routes", "slt-no-routes", "mst-n
 #: The paper's headline comparison (its Tables III and V: Proposed against MST): the MST
 #: agent with the SLT (any preset that has one) and without it.
 SLT_QUESTION_AGENTS = ("mst", "scenerep", "scenerep-authors")
-#: The SLT settings a row of that comparison shows (agents without the SLT show none).
-SLT_COLUMNS = (("slt_target", "targets"), ("slt_horizon", "T_G"), ("augment", "rotation"),
-               ("slt_target_augment", "target rotation"))
+#: The SLT settings a row of that comparison shows (agents without the SLT show none; the
+#: critic's rotation, `augment`, and the n-step return have columns of their own).
+SLT_COLUMNS = (("slt_target", "targets"), ("slt_horizon", "T_G"), ("slt_target_augment", "target rotation"))
 #: Titles of report.md's sections that the README's SLT block copies.
 SLT_TITLE = "## The SLT question"
 TG_TITLE = "## Test success vs the SLT horizon T_G"
@@ -946,12 +946,12 @@ class _Report:
 
         fig, ax = plt.subplots(figsize=(6.0, 3.8))
         rows, rows_csv = [], []
-        for i, ((backend, scenario, _), points) in enumerate(sorted(series.items(), key=lambda kv: (
+        for i, ((backend, scenario, rest), points) in enumerate(sorted(series.items(), key=lambda kv: (
                 self.backends.index(kv[0][0]), _scenario_rank(kv[0][1]), kv[0][2]))):
             xs = sorted(points)
             means = [100 * points[x].rates["success_rate"][0] for x in xs]
             stds = [100 * (points[x].rates["success_rate"][1] or 0.0) for x in xs]
-            label = f"line {i + 1}: {scenario} ({backend}), {_[0]}"
+            label = f"line {i + 1}: {scenario} ({backend}), {rest[0]}"  # rest[0]: the agent
             ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=label)
             for x in xs:
                 c = points[x]
@@ -999,7 +999,7 @@ class _Report:
                     a, b = main.get((m, s)), other.get((m, s))
                     first = a or b
                     st = first.results[0].settings
-                    slt = (", ".join(f"{label} {st.get(k)}" for k, label in SLT_COLUMNS if k != "augment")
+                    slt = (", ".join(f"{label} {st.get(k)}" for k, label in SLT_COLUMNS)
                            if _has_slt(methods[m]) else "none")
                     commits = sorted({run_of[r.path].commit[:7] for c in (a, b) if c for r in c.results
                                       if r.path in run_of and run_of[r.path].commit})
@@ -1041,9 +1041,9 @@ class _Report:
         self.add(f"CSV (percent): `{name}`.", "")
 
     def _slt_verdict(self, scenario: str, ranked: list[tuple[str, str, Cell]]) -> str:
-        """One sentence: the highest mean success with the SLT against the highest without,
-        among the settings with the most seeds' worth (two or more where both sides have
-        them), and whether their Wilson intervals are disjoint."""
+        """One sentence: the highest mean success with the SLT against the highest without
+        (each side's settings with two seeds or more, where it has any), and whether their
+        Wilson intervals are disjoint."""
         def pick(slt: bool) -> tuple[str, Cell] | None:
             side = [(m, c) for m, a, c in ranked if _has_slt(a) == slt]
             several = [(m, c) for m, c in side if c.seeds >= 2]

@@ -23,7 +23,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         from scenerep.analysis.report import readme_block, slt_readme_block, update_readme
 
         report_md = Path(summary.path).read_text()
-        update_readme(Path(args.readme), readme_block(report_md, args.out, args.plan), slt_readme_block(report_md, args.out))
+        update_readme(Path(args.readme), readme_block(report_md, args.out, args.plan),
+                      slt_readme_block(report_md, args.out))
         print(f"updated the generated tables in {args.readme}")
     return 0
 
