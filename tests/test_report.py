@@ -433,3 +433,29 @@ def test_each_agent_with_the_slt_gets_its_own_tg_line(tmp_path):
     for r in _rows(tmp_path / "report" / "tg_success.csv"):
         lines.setdefault(r["method"].split(" ")[0], []).append((r["slt_horizon"], float(r["success_mean"])))
     assert lines == {"scenerep": [("3", 20.0), ("10", 40.0)], "scenerep-authors": [("3", 60.0), ("10", 80.0)]}
+
+
+def test_cells_say_how_far_runs_that_stopped_early_got(tmp_path):
+    root = tmp_path / "runs"
+
+    def planned(run: Path, steps: int) -> Path:
+        cfg = json.loads((run / "config.json").read_text())
+        cfg["train"]["steps"] = steps
+        (run / "config.json").write_text(json.dumps(cfg))
+        return run
+
+    _evaluate(planned(_run(root, "drq", "left_turn", 0, steps=38_000), 100_000), 20)  # stopped at 38k
+    _evaluate(planned(_run(root, "mst", "left_turn", 0, steps=2_400), 2_500), 30)  # last row a logging interval short
+    _evaluate(planned(_run(root, "scenerep", "left_turn", 0, steps=2_000), 2_000), 30)
+    _evaluate(planned(_run(root, "scenerep", "left_turn", 1, steps=1_200), 2_000), 30)  # one of two seeds short
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+    md = summary.path.read_text()
+    rows = {r["method"]: r for r in _rows(tmp_path / "report" / "table3_test_best.csv")}
+    assert (rows["drq"]["seeds_stopped_early"], rows["drq"]["min_steps_reached_stopped"],
+            rows["drq"]["planned_steps"]) == ("1", "38000.0", "100000")
+    assert rows["mst"]["seeds_stopped_early"] == "0" and rows["mst"]["min_steps_reached_stopped"] == ""
+    assert rows["scenerep"]["seeds_stopped_early"] == "1"
+    table = md.split("## Table III: test results (best checkpoint)")[1].split("\n## ")[0]
+    assert "1 seed† · W [" in table and "<br>stopped at 38k of 100k steps" in table
+    assert "1 of 2 seeds stopped early (1k of 2k steps)" in table
+    assert table.count("<br>stopped at") + table.count("seeds stopped early") == 2  # not mst's 2 500 steps

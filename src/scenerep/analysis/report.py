@@ -670,6 +670,7 @@ class _Report:
                                {run.backend for run in found.runs}, key=lambda b: (b != "highway", b))
         self.files: list[Path] = []
         self.lines: list[str] = []
+        self.run_of = {r.path: run for run in found.runs for r in run.evaluations}  # eval.json -> its run
 
     # -- helpers
 
@@ -688,6 +689,35 @@ class _Report:
             except ValueError:
                 continue
         return str(path)
+
+    def stopped(self, cell: Cell) -> tuple[list[RunInfo], float | None]:
+        """The runs behind a cell that stopped short of their planned steps (config.json's
+        `steps`; a run whose last progress row is within a logging interval of it, or within
+        `TRAINED_SHARE`, counts as finished), and the planned steps."""
+        runs = [self.run_of[r.path] for r in cell.results if r.path in self.run_of]
+        short, planned = [], None
+        for run in runs:
+            steps = run.settings.get("steps")
+            if isinstance(steps, (int, float)) and not isinstance(steps, bool) and steps > 0:
+                planned = steps if planned is None else max(planned, steps)
+                logged = sorted(x for x in run.progress.get("step", []) if not math.isnan(x))
+                interval = logged[-1] - logged[-2] if len(logged) >= 2 else 0.0  # progress.csv's row spacing
+                if run.steps < TRAINED_SHARE * steps and run.steps + interval <= steps:
+                    short.append(run)  # short by more than its last row's logging interval
+        return short, planned
+
+    def stopped_text(self, cell: Cell) -> str:
+        """`stopped at 38k of 100k steps` (one seed) or `2 of 3 seeds stopped early (38-78k of
+        100k steps)`, or "" where every run behind the cell trained its planned steps."""
+        short, planned = self.stopped(cell)
+        if not short or planned is None:
+            return ""
+        k = lambda x: f"{x / 1000:.0f}k" if x >= 1000 else f"{x:.0f}"  # noqa: E731
+        reached = sorted(run.steps for run in short)
+        span = k(reached[0]) if len(reached) == 1 else f"{k(reached[0])}-{k(reached[-1])}"
+        if cell.seeds == 1:
+            return f"stopped at {span} of {k(planned)} steps"
+        return f"{len(short)} of {cell.seeds} seeds stopped early ({span} of {k(planned)} steps)"
 
     def csv(self, name: str, head: list[str], rows: list[list[object]]) -> str:
         path = self.out / name
@@ -732,9 +762,9 @@ class _Report:
         title = "test results" if self.split == "test" else f"{self.split} results"
         self.add(f"## Table III: {title} ({checkpoint} checkpoint)", "",
                  "The paper's `tab:tab2`. Per cell: **success** / collision / stagnation % (and off-route, where "
-                 "not 0: the rest), the seeds, W and B "
-                 "intervals of success, and the paper's success / collision / stagnation where it has that "
-                 "method and scenario (all its numbers: last section).", "")
+                 "not 0: the rest), the seeds, W and B intervals of success, how far its runs got where one "
+                 "stopped short of its planned steps, and the paper's success / collision / stagnation where it "
+                 "has that method and scenario (all its numbers: last section).", "")
         rows_csv: list[list] = []
 
         def cell_text(backend: str, m: str, agent: str, s: str, c) -> str:
@@ -742,6 +772,8 @@ class _Report:
             paper = f"<br>paper {pv['success']} / {pv['collision']} / {pv['stagnation']}" if pv else ""
             rt = c.rates
             off = f" (off-route {_pct(c.off_route)})" if c.off_route and round(100 * c.off_route) else ""
+            short, planned = self.stopped(c)
+            stopped = self.stopped_text(c)
             rows_csv.append([backend, m, agent, s, self.split, c.key["checkpoint"], c.seeds,
                              " ".join("-" if r.seed is None else str(r.seed) for r in c.results),
                              sum(_counted(r) for r in c.results), *_rate_columns(c),
@@ -749,10 +781,12 @@ class _Report:
                              *_pct_pair(c.wilson), *_pct_pair(c.bootstrap), c.few_seeds,
                              pname if pv else None,
                              *_paper_columns(pv, ("success", "collision", "stagnation")),
-                             " ".join(self.show(r.path) for r in c.results)])
+                             " ".join(self.show(r.path) for r in c.results), len(short),
+                             min((run.steps for run in short), default=None), planned])
             return (f"**{_pm(*rt['success_rate'])}** / {_pm(*rt['collision_rate'])} / "
                     f"{_pm(*rt['stagnation_rate'])}{off}<br>{_seeds_text(c)} · W {_interval(c.wilson)}"
-                    + (f" · B {_interval(c.bootstrap)}" if c.bootstrap else "") + paper)
+                    + (f" · B {_interval(c.bootstrap)}" if c.bootstrap else "")
+                    + (f"<br>{stopped}" if stopped else "") + paper)
 
         self.method_grids(checkpoint, cell_text)
         count = len(rows_csv)
@@ -761,7 +795,8 @@ class _Report:
                          "episodes", "success_mean", "success_std", "collision_mean", "collision_std",
                          "stagnation_mean", "stagnation_std", "off_route_mean", "success_wilson_lo", "success_wilson_hi",
                          "success_bootstrap_lo", "success_bootstrap_hi", "fewer_seeds_than_paper", "paper_method",
-                         "paper_success", "paper_collision", "paper_stagnation", "evaluations"], rows_csv)
+                         "paper_success", "paper_collision", "paper_stagnation", "evaluations",
+                         "seeds_stopped_early", "min_steps_reached_stopped", "planned_steps"], rows_csv)
         if not rows_csv:
             self.add(f"No {self.split} evaluation of a {checkpoint} checkpoint was found.", "")
         self.add(f"CSV (percent): `{name}`.", "")
@@ -984,7 +1019,7 @@ class _Report:
         both were evaluated, each setting's success at the main and the other checkpoint, its
         SLT settings, seeds and the commits that trained it; then one line comparing the
         best-measured setting with the SLT against the best without it."""
-        run_of = {r.path: run for run in self.found.runs for r in run.evaluations}
+        run_of = self.run_of
         rows_csv, blocks = [], []
         for backend in self.backends:
             main, other = self.table_cells(backend, self.checkpoint), self.table_cells(backend, self.other)
@@ -1004,7 +1039,8 @@ class _Report:
                     commits = sorted({run_of[r.path].commit[:7] for c in (a, b) if c for r in c.results
                                       if r.path in run_of and run_of[r.path].commit})
                     rows.append([f"`{m}`", slt, str(st.get("augment")), str(st.get("n_step", 1)),
-                                 _seeds_text(a) if a else "–",
+                                 (_seeds_text(a) + (f", {self.stopped_text(a)}" if self.stopped_text(a) else ""))
+                                 if a else "–",
                                  f"**{_pm(*a.rates['success_rate'])}** {_interval(a.wilson)}" if a else "–",
                                  f"{_pm(*b.rates['success_rate'])} {_interval(b.wilson)}" if b else "–",
                                  " ".join(commits) or "–"])
