@@ -46,6 +46,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "drq": dict(encoder="cnn", use_slt=False),
 }
 
+
+def has_slt(agent: str) -> bool:
+    """Whether a preset trains the SLT (the sequential latent Transformer's predictive loss)."""
+    return bool(PRESETS.get(agent, {}).get("use_slt"))
+
+
 #: Settings where a baseline's own paper differs from Table II (`original-code.md`);
 #: applied as the defaults of that agent, still overridable on the CLI.
 PRESET_DEFAULTS: dict[str, dict[str, Any]] = {

@@ -42,7 +42,7 @@ def run_labels(runs: list[Path]) -> list[str]:
     apart; a setting missing from an older run's config is not counted). A run without
     config.json is labelled by its folder name. The SLT's settings (`slt_*`) are not shown
     for an agent without an SLT: its config carries them, but they do nothing there."""
-    from scenerep.registry import PRESETS  # lazy: the registry imports the whole stack
+    from scenerep.registry import has_slt  # lazy: the registry imports the whole stack
 
     settings = [run_settings(r) for r in runs]
     differing = differing_settings(settings)
@@ -51,8 +51,8 @@ def run_labels(runs: list[Path]) -> list[str]:
         if not s:
             labels.append(Path(run).name)
             continue
-        has_slt = PRESETS.get(str(s["agent"]), {}).get("use_slt", False)
-        extra = " ".join(f"{k}={s[k]}" for k in differing if k in s and (has_slt or not k.startswith("slt_")))
+        slt = has_slt(str(s["agent"]))
+        extra = " ".join(f"{k}={s[k]}" for k in differing if k in s and (slt or not k.startswith("slt_")))
         labels.append(" ".join(x for x in (f"{s['agent']} {s['scenario']} s{s['seed']}", extra) if x))
     return labels
 

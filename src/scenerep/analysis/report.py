@@ -643,10 +643,9 @@ def _method_order(methods: dict[str, str]) -> list[str]:
 
 
 def _has_slt(agent: str) -> bool:
-    """Whether a preset trains the SLT (the sequential latent Transformer's predictive loss)."""
-    from scenerep.registry import PRESETS
+    from scenerep.registry import has_slt  # lazy: the registry imports the whole stack
 
-    return bool(PRESETS.get(agent, {}).get("use_slt"))
+    return has_slt(agent)
 
 
 class _Report:
@@ -706,10 +705,10 @@ class _Report:
                     short.append(run)  # short by more than its last row's logging interval
         return short, planned
 
-    def stopped_text(self, cell: Cell) -> str:
+    def stopped_text(self, cell: Cell, short: list[RunInfo], planned: float | None) -> str:
         """`stopped at 38k of 100k steps` (one seed) or `2 of 3 seeds stopped early (38-78k of
-        100k steps)`, or "" where every run behind the cell trained its planned steps."""
-        short, planned = self.stopped(cell)
+        100k steps)`, from `stopped(cell)`; "" where every run behind the cell trained its
+        planned steps."""
         if not short or planned is None:
             return ""
         k = lambda x: f"{x / 1000:.0f}k" if x >= 1000 else f"{x:.0f}"  # noqa: E731
@@ -773,7 +772,7 @@ class _Report:
             rt = c.rates
             off = f" (off-route {_pct(c.off_route)})" if c.off_route and round(100 * c.off_route) else ""
             short, planned = self.stopped(c)
-            stopped = self.stopped_text(c)
+            stopped = self.stopped_text(c, short, planned)
             rows_csv.append([backend, m, agent, s, self.split, c.key["checkpoint"], c.seeds,
                              " ".join("-" if r.seed is None else str(r.seed) for r in c.results),
                              sum(_counted(r) for r in c.results), *_rate_columns(c),
@@ -1019,7 +1018,7 @@ class _Report:
         both were evaluated, each setting's success at the main and the other checkpoint, its
         SLT settings, seeds and the commits that trained it; then one line comparing the
         best-measured setting with the SLT against the best without it."""
-        run_of = self.run_of
+        run_of = self.run_of  # eval.json -> its run
         rows_csv, blocks = [], []
         for backend in self.backends:
             main, other = self.table_cells(backend, self.checkpoint), self.table_cells(backend, self.other)
@@ -1038,9 +1037,9 @@ class _Report:
                            if _has_slt(methods[m]) else "none")
                     commits = sorted({run_of[r.path].commit[:7] for c in (a, b) if c for r in c.results
                                       if r.path in run_of and run_of[r.path].commit})
+                    stopped = self.stopped_text(a, *self.stopped(a)) if a else ""
                     rows.append([f"`{m}`", slt, str(st.get("augment")), str(st.get("n_step", 1)),
-                                 (_seeds_text(a) + (f", {self.stopped_text(a)}" if self.stopped_text(a) else ""))
-                                 if a else "–",
+                                 (_seeds_text(a) + (f", {stopped}" if stopped else "")) if a else "–",
                                  f"**{_pm(*a.rates['success_rate'])}** {_interval(a.wilson)}" if a else "–",
                                  f"{_pm(*b.rates['success_rate'])} {_interval(b.wilson)}" if b else "–",
                                  " ".join(commits) or "–"])
@@ -1390,17 +1389,26 @@ README_BEGIN = "<!-- scenerep report: Table III (best checkpoint); generated, do
 README_END = "<!-- end of scenerep report -->"
 
 
+def _section(report_md: str, title: str) -> str | None:
+    """A `## ` section of report.md without its title line, or None where it has none."""
+    if title not in report_md:
+        return None
+    start = report_md.index(title)
+    end = report_md.find("\n## ", start + 1)
+    return report_md[start:end if end >= 0 else None].strip().split("\n", 1)[1].strip()
+
+
 def readme_block(report_md: str, report_dir: str, plans: list[str] | None = None) -> str:
     """The report's first Table III (the best checkpoint's, every backend), for the README,
     with the command that made it (`plans`: its `--plan` specs) and a link to the whole
     report (where the plan's missing cells are listed)."""
-    start = report_md.index("## Table III")
-    end = report_md.index("\n## ", start + 1)
-    body = report_md[start:end].strip().split("\n", 1)[1].strip().replace("### ", "#### ")  # under a README ###
-    if ORDERING_TITLE in report_md:  # its summary: where the paper's order holds, where not
-        o = report_md.index(ORDERING_TITLE)
-        section = report_md[o:report_md.index("\n## ", o + 1)]
-        bullets = [line for line in section.splitlines() if line.startswith("- **")]
+    table = _section(report_md, "## Table III")
+    if table is None:
+        raise ValueError("the report has no Table III")
+    body = table.replace("### ", "#### ")  # under a README ###
+    ordering = _section(report_md, ORDERING_TITLE)
+    if ordering:  # its summary: where the paper's order holds, where not
+        bullets = [line for line in ordering.splitlines() if line.startswith("- **")]
         if bullets:
             body += ("\n\n#### The paper's order of methods\n\nPairs of our agents the paper ranks, with "
                      "intervals resolved (disjoint Wilson 95% intervals) or not; every pair is in the report.\n\n"
@@ -1414,15 +1422,6 @@ def readme_block(report_md: str, report_dir: str, plans: list[str] | None = None
 
 SLT_README_BEGIN = "<!-- scenerep report: the SLT question; generated, do not edit -->"
 SLT_README_END = "<!-- end of the SLT question -->"
-
-
-def _section(report_md: str, title: str) -> str | None:
-    """A `## ` section of report.md without its title line, or None where it has none."""
-    if title not in report_md:
-        return None
-    start = report_md.index(title)
-    end = report_md.find("\n## ", start + 1)
-    return report_md[start:end if end >= 0 else None].strip().split("\n", 1)[1].strip()
 
 
 def slt_readme_block(report_md: str, report_dir: str = "results/report") -> str:
@@ -1446,9 +1445,11 @@ def update_readme(readme: Path, block: str, slt_block: str | None = None) -> Non
     if README_BEGIN not in text or README_END not in text:
         raise ValueError(f"{readme} has no generated report block: add the two lines\n{README_BEGIN}\n{README_END}\n"
                          f"where the table belongs")
-    a, b = text.index(README_BEGIN), text.index(README_END) + len(README_END)
-    text = text[:a] + block + text[b:]
+    def replaced(text: str, begin: str, end: str, new: str) -> str:
+        a, b = text.index(begin), text.index(end) + len(end)
+        return text[:a] + new + text[b:]
+
+    text = replaced(text, README_BEGIN, README_END, block)
     if slt_block is not None and SLT_README_BEGIN in text and SLT_README_END in text:
-        a, b = text.index(SLT_README_BEGIN), text.index(SLT_README_END) + len(SLT_README_END)
-        text = text[:a] + slt_block + text[b:]
+        text = replaced(text, SLT_README_BEGIN, SLT_README_END, slt_block)
     readme.write_text(text)
