@@ -427,12 +427,38 @@ def test_each_agent_with_the_slt_gets_its_own_tg_line(tmp_path):
     for horizon, successes in ((3, 30), (10, 40)):
         _evaluate(_run(root, "scenerep-authors", "roundabout_c", 0, slt_horizon=horizon, **authors), successes)
         _evaluate(_run(root, "scenerep", "roundabout_c", 0, slt_horizon=horizon), successes - 20)
-    _evaluate(_run(root, "mst", "roundabout_c", 0), 5)  # no SLT: no T_G line
+    # No SLT, so no line of their own; each is T_G 0 of the SLT preset it trains alike with
+    _evaluate(_run(root, "mst", "roundabout_c", 0), 5)  # scenerep's settings (rotation on)
+    _evaluate(_run(root, "mst", "roundabout_c", 0, augment=False), 10)  # scenerep-authors' (rotation off)
+    _evaluate(_run(root, "mst", "roundabout_c", 0, augment=False, n_step=4), 45)  # neither's
     build_report([root], tmp_path / "report", reps=REPS)
-    lines: dict[str, list[tuple[str, float]]] = {}
+    lines: dict[str, list[tuple[str, str, float]]] = {}
     for r in _rows(tmp_path / "report" / "tg_success.csv"):
-        lines.setdefault(r["method"].split(" ")[0], []).append((r["slt_horizon"], float(r["success_mean"])))
-    assert lines == {"scenerep": [("3", 20.0), ("10", 40.0)], "scenerep-authors": [("3", 60.0), ("10", 80.0)]}
+        lines.setdefault(r["line"], []).append((r["slt_horizon"], r["method"], float(r["success_mean"])))
+    assert sorted(lines.values()) == [
+        [("0", "mst", 10.0), ("3", "scenerep", 20.0), ("10", "scenerep (slt_horizon 10)", 40.0)],
+        [("0", "mst (augment False)", 20.0), ("3", "scenerep-authors (slt_horizon 3)", 60.0),
+         ("10", "scenerep-authors", 80.0)]]
+
+
+def test_a_planned_tg0_trial_is_done_by_the_no_slt_presets_run_on_its_settings(tmp_path):
+    """T_G 0 of an SLT preset trains exactly as its preset without the SLT (`test_training`), so
+    the plan counts such a run, with the same settings otherwise, as that trial's."""
+    spec = tmp_path / "plan.toml"
+    spec.write_text('name = "tg"\n[grid]\nagents = ["scenerep-authors"]\nscenarios = ["left_turn"]\nseeds = [0]\n'
+                    '[[variants]]\nname = "tg0"\nsettings = { slt_horizon = 0 }\n'
+                    '[[variants]]\nname = "tg3"\nsettings = { slt_horizon = 3 }\n'
+                    '[train]\nsteps = 1000\n[settings]\nlr = 1e-4\ninit_alpha = 1.0\n'
+                    '[evaluate]\ncheckpoints = ["best"]\n[estimate]\nsteps_per_s = { scenerep-authors = 10 }\n')
+    root = tmp_path / "runs"
+    for settings in (dict(augment=False, n_step=4), dict(augment=True), dict(augment=False)):
+        run = _run(root, "mst", "left_turn", 0, **settings)  # only the last has the trial's settings
+        (run / "policy.pt").write_bytes(b"weights")
+        _evaluate(run, 30)
+    build_report([root], tmp_path / "report", reps=REPS, plans=[spec])
+    rows = {r["variant"]: r for r in _rows(tmp_path / "report" / "plan_tg.csv")}
+    assert (rows["tg0"]["done"], rows["tg0"]["missing"]) == ("0", "")
+    assert (rows["tg3"]["done"], rows["tg3"]["missing"]) == ("", "0")
 
 
 def test_cells_say_how_far_runs_that_stopped_early_got(tmp_path):

@@ -303,3 +303,24 @@ def test_resume_in_a_driven_warm_up_episode_is_exact(tmp_path, monkeypatch):
 def test_warm_up_policy_choices_are_checked():
     with pytest.raises(ValueError, match="warmup_policy.*uniform.*rdm.*mixed"):
         SACConfig(warmup_policy="careful")
+
+
+def test_an_slt_preset_at_horizon_zero_trains_exactly_as_mst(tmp_path):
+    """T_G 0 of the T_G sweep is its no-SLT point: `scenerep-authors` at slt_horizon 0 trains
+    the very parameters `mst` trains on the same settings, which is why the report may plot
+    such `mst` runs at T_G 0 (`analysis.report`, `registry.without_slt`)."""
+    torch.set_num_threads(1)
+    for name, agent, horizon in (("tg0", "scenerep-authors", 0), ("mst", "mst", 3)):
+        cfg = TrainConfig(agent=agent, scenario="overtake", steps=100, seed=0, log_every=40, checkpoint_every=1,
+                          threads=1)
+        agent_cfg = SACConfig(**TINY, augment=False, n_step=2, slt_horizon=horizon, slt_target="momentum",
+                              slt_target_augment=False)
+        make_trainer(cfg, agent_cfg, tmp_path / name, progress=False).train()
+    a, b = (load_agent(tmp_path / n, "last", "cpu")[0] for n in ("tg0", "mst"))
+    assert a.slt is None
+    for part in ("encoder", "critic", "actor", "target_encoder"):
+        sa, sb = getattr(a, part).state_dict(), getattr(b, part).state_dict()
+        assert sa.keys() == sb.keys()
+        for k in sa:
+            assert torch.equal(sa[k], sb[k]), f"{part}.{k}"
+    assert torch.equal(a.log_alpha, b.log_alpha)

@@ -52,6 +52,17 @@ def has_slt(agent: str) -> bool:
     return bool(PRESETS.get(agent, {}).get("use_slt"))
 
 
+def without_slt(agent: str) -> str | None:
+    """The preset with `agent`'s parts but no SLT (`scenerep` -> `mst`, `slt-no-routes` ->
+    `mst-no-routes`), or None for a preset without one. An SLT preset at `slt_horizon` 0 trains
+    exactly what this preset trains on the same settings (`tests/test_training.py`)."""
+    flags = PRESETS.get(agent)
+    if not flags or not flags.get("use_slt"):
+        return None
+    plain = {**flags, "use_slt": False}
+    return next((name for name, f in PRESETS.items() if f == plain), None)
+
+
 #: Settings where a baseline's own paper differs from Table II (`original-code.md`);
 #: applied as the defaults of that agent, still overridable on the CLI.
 PRESET_DEFAULTS: dict[str, dict[str, Any]] = {

@@ -444,8 +444,15 @@ def plan_cells(found: Found, sweep: Sweep) -> list[PlannedCell]:
         want = _trial_settings(trial)
         cell.steps = int(want["steps"])
         cell.seeds.append(trial.seed)
-        matches = [run for run in found.runs if run.agent == trial.agent and run.scenario == trial.scenario
-                   and run.backend == backend and run.seed == trial.seed and _same_method(run, want, traffic)]
+        twin = _without_slt(trial.agent) if want.get("slt_horizon") == 0 else None  # T_G 0: no SLT
+
+        def trains_it(run: RunInfo) -> bool:
+            if run.agent == trial.agent:
+                return _same_method(run, want, traffic)
+            return run.agent == twin and run.traffic == traffic and _trains_alike(want, run.settings)
+
+        matches = [run for run in found.runs if run.scenario == trial.scenario and run.backend == backend
+                   and run.seed == trial.seed and trains_it(run)]
         trained = [run for run in matches if run.steps >= TRAINED_SHARE * cell.steps]
         evaluated = [run for run in trained if _evaluated(run, trial)]
         if any(run.weights for run in evaluated):
@@ -646,6 +653,22 @@ def _has_slt(agent: str) -> bool:
     from scenerep.registry import has_slt  # lazy: the registry imports the whole stack
 
     return has_slt(agent)
+
+
+def _without_slt(agent: str) -> str | None:
+    from scenerep.registry import without_slt  # lazy, as above
+
+    return without_slt(agent)
+
+
+def _trains_alike(with_slt: dict[str, object], plain: dict[str, object]) -> bool:
+    """Flat settings of an SLT preset's run and of its no-SLT twin's (`_without_slt`) that
+    train alike once the SLT is off: equal in everything but the agent, the seed and the
+    SLT's own settings."""
+    def rest(s: dict[str, object]) -> dict[str, str]:
+        return {k: repr(v) for k, v in s.items() if k not in ("agent", "seed") and not k.startswith("slt_")}
+
+    return rest(with_slt) == rest(plain)
 
 
 class _Report:
@@ -956,6 +979,17 @@ class _Report:
                         rows_csv)
         self.add(f"CSV: `{name}`.", "")
 
+    def no_slt_twin(self, c: Cell) -> Cell | None:
+        """The cell of `c`'s preset without the SLT (`_without_slt`) on `c`'s scenario and
+        checkpoint whose runs train alike at T_G 0 (`_trains_alike`, the same traffic)."""
+        twin = _without_slt(str(c.key["agent"]))
+        for d in self.cells.values():
+            if (d.key["agent"] == twin and all(d.key[k] == c.key[k] for k in ("backend", "scenario", "checkpoint"))
+                    and self.found.traffic[d.results[0].path] == self.found.traffic[c.results[0].path]
+                    and _trains_alike(c.results[0].settings, d.results[0].settings)):
+                return d
+        return None
+
     def tg(self) -> None:
         """Test success against the SLT horizon T_G (the paper's T_G figure), where runs of an
         agent with the SLT (scenerep, scenerep-authors) differing in `slt_horizon` were
@@ -971,6 +1005,10 @@ class _Report:
                 rest = (agent, *(repr(s.get(k)) for k in others))  # the same agent and other settings: one line
                 series.setdefault((c.key["backend"], c.key["scenario"], rest), {})[int(s["slt_horizon"])] = c
         series = {k: v for k, v in series.items() if len(v) >= 2}
+        for points in series.values():  # T_G 0 is the no-SLT preset on the same settings, where that was run
+            twin = None if 0 in points else self.no_slt_twin(next(iter(points.values())))
+            if twin is not None:
+                points[0] = twin
         if not series:
             return
         import matplotlib
@@ -1009,7 +1047,9 @@ class _Report:
                  f"The paper's T_G figure (it tries T_G = 0, 3, 5, 10, 20; Table II's is 3; its numbers are not "
                  f"in the tex). Mean ± std over seeds of the {self.split} success ({self.checkpoint} "
                  "checkpoint) of an agent with the SLT, one line per scenario, agent and setting of the other "
-                 "options that differ.", "",
+                 "options that differ. At T_G 0 an SLT preset has no SLT and trains exactly as its preset "
+                 "without one on the same settings; where it was not run at T_G 0, that preset's runs are the "
+                 "point (the method column names them).", "",
                  _md(["line", "scenario", "backend", "T_G", "method", "seeds", "success %"], rows), "",
                  "![test success vs T_G](tg_success.png)", "", f"CSV: `{name}`.", "")
 
