@@ -70,6 +70,10 @@ def _evaluate(run: Path | None, successes: int, episodes: int = 50, split: str =
     return folder / "eval.json"
 
 
+#: drq's own defaults (`PRESET_DEFAULTS`), as its runs' configs record them
+DRQ = dict(augment=False, batch_size=128, tau=0.01, init_alpha=0.1, lr=1e-4)
+
+
 def _rows(path: Path) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
@@ -470,7 +474,7 @@ def test_cells_say_how_far_runs_that_stopped_early_got(tmp_path):
         (run / "config.json").write_text(json.dumps(cfg))
         return run
 
-    _evaluate(planned(_run(root, "drq", "left_turn", 0, steps=38_000), 100_000), 20)  # stopped at 38k
+    _evaluate(planned(_run(root, "drq", "left_turn", 0, steps=38_000, **DRQ), 100_000), 20)  # stopped at 38k
     _evaluate(planned(_run(root, "mst", "left_turn", 0, steps=2_400), 2_500), 30)  # last row a logging interval short
     _evaluate(planned(_run(root, "scenerep", "left_turn", 0, steps=2_000), 2_000), 30)
     _evaluate(planned(_run(root, "scenerep", "left_turn", 1, steps=1_200), 2_000), 30)  # one of two seeds short
@@ -485,3 +489,16 @@ def test_cells_say_how_far_runs_that_stopped_early_got(tmp_path):
     assert "1 seed† · W [" in table and "<br>stopped at 38k of 100k steps" in table
     assert "1 of 2 seeds stopped early (1k of 2k steps)" in table
     assert table.count("<br>stopped at") + table.count("seeds stopped early") == 2  # not mst's 2 500 steps
+
+
+def test_a_run_off_its_presets_own_defaults_says_so_even_alone(tmp_path):
+    """A preset's own defaults (`PRESET_DEFAULTS`) name it, so a lone run off one is labelled
+    by it: the small-CNN DrQ run, and an SLT preset's runs from before its defaults changed."""
+    root = tmp_path / "runs"
+    _evaluate(_run(root, "drq", "left_turn", 0, **{**DRQ, "batch_size": 32, "cnn_channels": [16, 32, 32, 64]}), 20)
+    authors = dict(slt_target="momentum", augment=False, slt_target_augment=False)  # its defaults but T_G
+    _evaluate(_run(root, "scenerep-authors", "left_turn", 0, slt_horizon=3, **authors), 20)
+    _evaluate(_run(root, "mst", "left_turn", 0, batch_size=32), 20)  # not mst's own: one run, no label
+    build_report([root], tmp_path / "report", reps=REPS)
+    methods = {r["method"] for r in _rows(tmp_path / "report" / "table3_test_best.csv")}
+    assert methods == {"drq (batch_size 32, cnn_channels 16/32/32/64)", "scenerep-authors (slt_horizon 3)", "mst"}

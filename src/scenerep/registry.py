@@ -64,10 +64,12 @@ def without_slt(agent: str) -> str | None:
 
 
 #: Settings where a baseline's own paper differs from Table II (`original-code.md`);
-#: applied as the defaults of that agent, still overridable on the CLI.
+#: applied as the defaults of that agent, still overridable on the CLI. A report labels a
+#: run by each of these it is off (`analysis.seeds.variant_labels`).
 PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
     "sac-lstm": dict(augment=False),  # plain SAC: upsilon is part of the Scene-Rep method
-    "drq": dict(augment=False, batch_size=128, tau=0.01, init_alpha=0.1, lr=1e-4),
+    # cnn_channels: SACConfig's own default, named here so a smaller CNN's runs say so
+    "drq": dict(augment=False, batch_size=128, tau=0.01, init_alpha=0.1, lr=1e-4, cnn_channels=(16, 64, 128, 256)),
     # The SLT as the authors' vector-state script trained it (smarts/train_sac_map.py at
     # dba3714: random_aug False, future_steps 10): targets from the critic's Polyak target
     # encoder and a momentum projector, T_G = 10, no rotation of any view.

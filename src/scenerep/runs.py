@@ -148,12 +148,19 @@ _LABEL_SKIP = {"out", "device", "threads", "resume", "log_every", "checkpoint_ev
 
 
 def flat_settings(config: dict) -> dict[str, object]:
-    """A run config's scalar train and agent settings, flattened (not where it ran or wrote)."""
+    """A run config's scalar train and agent settings, flattened (not where it ran or wrote);
+    a list of numbers (layer widths, CNN channels) as one text, `16/32/32/64`, the same
+    whether the config came from JSON (a list) or a dataclass (a tuple)."""
     flat: dict[str, object] = {}
     for section in _LABEL_SECTIONS:
         for key, value in (config.get(section) or {}).items():
-            if key not in _LABEL_SKIP and isinstance(value, (int, float, str, bool)):
+            if key in _LABEL_SKIP:
+                continue
+            if isinstance(value, (int, float, str, bool)):
                 flat[key] = value
+            elif isinstance(value, (list, tuple)) and value and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+                flat[key] = "/".join(str(v) for v in value)
     return flat
 
 

@@ -186,11 +186,17 @@ def _label_defaults(agent: str) -> dict[str, object]:
 def variant_labels(agent: str, settings: list[dict[str, object]], defaults: dict[str, object] | None = None,
                    skip: tuple[str, ...] = ("backend",)) -> list[str]:
     """One method name per settings dict of one agent: the agent, plus each setting that
-    differs between the dicts (`differing_settings`) and is not at its default, e.g.
-    `scenerep (init_alpha 0.1)`. Two dicts that differ get two names (where they differ,
-    at least one is off its default). `defaults` adds to today's (e.g. traffic keys:
+    differs between the dicts (`differing_settings`), or that the agent's preset sets
+    (`PRESET_DEFAULTS`), and is not at its default, e.g. `scenerep (init_alpha 0.1)`. Two
+    dicts that differ get two names (where they differ, at least one is off its default). `defaults` adds to today's (e.g. traffic keys:
     "default"); `skip` names settings shown elsewhere (the backend: one table each)."""
+    from scenerep.registry import PRESET_DEFAULTS
+
+    # A preset's own defaults name it: a run off one is labelled so even where all its runs
+    # are (runs from before a preset's defaults changed keep telling what they trained).
+    own = [k for k in PRESET_DEFAULTS.get(agent, {}) if k not in skip and any(k in s for s in settings)]
     differing = [k for k in differing_settings(settings) if k not in skip]
+    differing += [k for k in own if k not in differing]
     base = {**_label_defaults(agent), **(defaults or {})}
     labels = []
     for s in settings:

@@ -167,7 +167,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                 match = [g for g in dataclasses.fields(other) if g.name == f.name] if other is not cls else []
                 if match:
                     defaults.append(f"{short[other]} {_default(match[0])}")
-            defaults += [f"{agent} {d[f.name]}" for agent, d in PRESET_DEFAULTS.items() if f.name in d]
+            defaults += [f"{agent} {d[f.name]}" for agent, d in PRESET_DEFAULTS.items()
+                         if f.name in d and d[f.name] != f.default]  # not where it only names the default
             _add_option(group, f.name, hints[f.name], f"{docs.get(f.name, '')} (default: {'; '.join(defaults)})",
                         cls)
     for action in parser._actions:
