@@ -389,9 +389,11 @@ def format_table(summary: dict[str, Any]) -> str:
     lo, hi = summary["success_ci95"]
     ct = summary["completion_time_s"]
     ct_s = f"{ct['mean']:.1f}±{ct['std']:.1f}" if ct else "-"
-    head = f"{'agent':<14}{'scenario':<14}{'split':<6}{'eps':>4}  {'succ%':>6} {'95% CI':>12}  {'coll%':>6} {'stag%':>6} {'off%':>5}  {'time s':>9}"
+    a = max(14, len(str(summary["agent"])) + 2)  # the longest preset name (scenerep-authors) keeps a gap
+    head = (f"{'agent':<{a}}{'scenario':<14}{'split':<6}{'eps':>4}  {'succ%':>6} {'95% CI':>12}  {'coll%':>6} "
+            f"{'stag%':>6} {'off%':>5}  {'time s':>9}")
     row = (
-        f"{summary['agent']:<14}{summary['scenario']:<14}{summary['split']:<6}{summary['episodes']:>4}  "
+        f"{summary['agent']:<{a}}{summary['scenario']:<14}{summary['split']:<6}{summary['episodes']:>4}  "
         f"{100 * summary['success_rate']:6.1f} {f'[{100 * lo:.0f},{100 * hi:.0f}]':>12}  "
         f"{100 * summary['collision_rate']:6.1f} {100 * summary['stagnation_rate']:6.1f} "
         f"{100 * summary['off_route_rate']:5.1f}  {ct_s:>9}"
