@@ -62,8 +62,15 @@ def test_resume_is_exact(tmp_path):
     c = first.train(stop_after_episodes=2)
     assert c.episodes == 2 and 40 < c.step < 260  # killed mid-run, after learning started
     del first
+    config_path = tmp_path / "cut" / "config.json"
+    started = json.loads(config_path.read_text())
+    assert "resumes" not in started
+    config_path.write_text(json.dumps({**started, "git_commit": "0ld5tart"}))  # as if started at older code
     second = make_trainer(cfg, SACConfig(**TINY), tmp_path / "cut", resume=True, progress=False)
     assert second.counters.step == c.step
+    resumed_cfg = json.loads(config_path.read_text())  # where it started, and each resume's step and code
+    assert resumed_cfg["git_commit"] == "0ld5tart"
+    assert resumed_cfg["resumes"] == [{"step": c.step, "git_commit": started["git_commit"]}]
     resumed = second.train()
     assert resumed.step == full.step == 260 and resumed.outcomes == full.outcomes
     a, _ = load_agent(tmp_path / "full", "last", "cpu")

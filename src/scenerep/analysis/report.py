@@ -112,7 +112,7 @@ class RunInfo:
     weights: list[str]
     evaluations: list[SeedResult] = field(default_factory=list)
     method: str = ""
-    commit: str | None = None  # config.json's git_commit: the code that trained it
+    commits: tuple[str, ...] = ()  # config.json's git_commit and each resume's: the code that trained it
 
     @property
     def has_curve(self) -> bool:
@@ -192,7 +192,15 @@ def _read_run(path: Path, files: set[str]) -> RunInfo | Problem | None:
                    backend=str(env.get("backend") or settings.get("backend", "highway")), seed=train["seed"],
                    settings=settings, traffic=_traffic(env.get("backend_kwargs", train.get("backend_kwargs"))),
                    steps=max(steps), progress=progress, weights=_weights(path),
-                   commit=config.get("git_commit") if isinstance(config.get("git_commit"), str) else None)
+                   commits=_commits(config))
+
+
+def _commits(config: dict) -> tuple[str, ...]:
+    """The commits that trained a run: config.json's `git_commit` (where it started) and each
+    of its `resumes`' (`training.run_folder.resumed_config`)."""
+    resumes = config.get("resumes") if isinstance(config.get("resumes"), list) else []
+    found = [config.get("git_commit"), *(r.get("git_commit") for r in resumes if isinstance(r, dict))]
+    return tuple(dict.fromkeys(c for c in found if isinstance(c, str) and c))
 
 
 def _check_summary(summary: Any) -> str | None:
@@ -1075,8 +1083,8 @@ class _Report:
                     st = first.results[0].settings
                     slt = (", ".join(f"{label} {st.get(k)}" for k, label in SLT_COLUMNS)
                            if _has_slt(methods[m]) else "none")
-                    commits = sorted({run_of[r.path].commit[:7] for c in (a, b) if c for r in c.results
-                                      if r.path in run_of and run_of[r.path].commit})
+                    commits = sorted({commit[:7] for c in (a, b) if c for r in c.results if r.path in run_of
+                                      for commit in run_of[r.path].commits})
                     stopped = self.stopped_text(a, *self.stopped(a)) if a else ""
                     rows.append([f"`{m}`", slt, str(st.get("augment")), str(st.get("n_step", 1)),
                                  (_seeds_text(a) + (f", {stopped}" if stopped else "")) if a else "–",

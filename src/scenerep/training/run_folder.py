@@ -25,6 +25,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Self
 
+from scenerep.files import atomic_write, git_commit
 from scenerep.training.checkpoint import load_checkpoint, save_checkpoint
 
 
@@ -89,9 +90,25 @@ class RunLock:
 
 
 def write_config(out: Path, config: Mapping[str, Any]) -> None:
-    """config.json of the run folder (created if needed)."""
+    """config.json of the run folder (created if needed), written atomically."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    text = (json.dumps(config, indent=2) + "\n").encode()
+    atomic_write(out / "config.json", lambda f: f.write(text))
+
+
+def resumed_config(out: Path, config: dict[str, Any], step: int) -> dict[str, Any]:
+    """`config` for a run resumed at agent step `step`: the commit that started it stays
+    `git_commit`, and `resumes` lists each resume's step and commit, so the code that trained
+    every stretch of the run is on record."""
+    try:
+        old = json.loads((out / "config.json").read_text())
+    except (OSError, ValueError):
+        old = {}
+    old = old if isinstance(old, dict) else {}
+    resumes = old.get("resumes") if isinstance(old.get("resumes"), list) else []
+    if "git_commit" in old:
+        config = {**config, "git_commit": old["git_commit"]}
+    return {**config, "resumes": [*resumes, {"step": step, "git_commit": git_commit()}]}
 
 
 def last_checkpoint_dir(ckpt_dir: Path) -> Path:

@@ -54,6 +54,7 @@ from scenerep.training.run_folder import (
     RunLock,
     check_run_folder,
     last_checkpoint_dir,
+    resumed_config,
     write_checkpoint_dir,
     write_config,
     write_policy_file,
@@ -167,9 +168,11 @@ class Trainer:
         self._lock = lock if lock is not None else RunLock(self.out)
         try:
             check_run_folder(self.out, resume)
+            config = self.full_config()
             if resume:
                 self._load_last()
-            write_config(self.out, self.full_config())
+                config = resumed_config(self.out, config, self.counters.step)
+            write_config(self.out, config)
         except BaseException:
             self._lock.release()
             raise
