@@ -143,11 +143,13 @@ def test_variants_ablations_tg_and_the_aggregate(tmp_path):
     tg = _rows(tmp_path / "report" / "tg_success.csv")
     assert [(r["slt_horizon"], float(r["success_mean"])) for r in tg] == [("3", 70.0), ("5", 80.0)]
     assert (tmp_path / "report" / "tg_success.png").exists()
+    assert (tmp_path / "report" / "tg_curves_line1.png").exists() and "](tg_curves_line1.png)" in md
     from scenerep.analysis.report import slt_readme_block
 
     block = slt_readme_block(md, "results/report")  # the SLT question, then the T_G figure linked into the report
     assert block.index("#### left_turn (highway backend)") < block.index("#### Test success vs the SLT horizon T_G")
     assert "](results/report/tg_success.png)" in block and "CSV: " not in block
+    assert "tg_curves_line1.png" not in block  # the curves stay in the report
     curve = [r for r in _rows(tmp_path / "report" / "curves_highway_left_turn.csv") if r["method"] == "mst"]
     # mst's seeds log 0.2 and 0.4: mean 0.3, standard error std / sqrt(2) = 0.1
     assert float(curve[0]["success_mean"]) == pytest.approx(0.3) and float(curve[0]["success_se"]) == pytest.approx(0.1)

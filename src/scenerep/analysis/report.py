@@ -998,6 +998,28 @@ class _Report:
                 return d
         return None
 
+    def tg_curves(self, line: int, scenario: str, backend: str, points: dict[int, Cell]) -> tuple[str, str | None]:
+        """One T_G line's training success curves, a curve per T_G: (alt text, PNG name), or no
+        PNG where none of its runs logs a training curve."""
+        import numpy as np
+
+        runs = {x: [self.run_of[r.path] for r in c.results if r.path in self.run_of] for x, c in points.items()}
+        runs = {x: [r for r in rs if r.has_curve] for x, rs in runs.items()}
+        alt = f"training curves of T_G line {line}"
+        if not any(runs.values()):
+            return alt, None
+        grid = np.linspace(0, max(r.steps for rs in runs.values() for r in rs), 201)[1:]
+        curves = {}
+        for x in sorted(runs):
+            if runs[x]:
+                n = len(runs[x])
+                curves[f"T_G {x}, {points[x].key['agent']} ({n} seed{'s' if n != 1 else ''})"] = mean_curve(
+                    [curve_on_grid(r.progress, "success_rate", grid) for r in runs[x]])
+        png = self.out / f"tg_curves_line{line}.png"
+        plot_mean_curves(grid, curves, png, f"T_G line {line}: {scenario} ({backend} backend)")
+        self.files.append(png)
+        return alt, png.name
+
     def tg(self) -> None:
         """Test success against the SLT horizon T_G (the paper's T_G figure), where runs of an
         agent with the SLT (scenerep, scenerep-authors) differing in `slt_horizon` were
@@ -1025,10 +1047,11 @@ class _Report:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(6.0, 3.8))
-        rows, rows_csv = [], []
+        rows, rows_csv, curve_links = [], [], []
         for i, ((backend, scenario, rest), points) in enumerate(sorted(series.items(), key=lambda kv: (
                 self.backends.index(kv[0][0]), _scenario_rank(kv[0][1]), kv[0][2]))):
             xs = sorted(points)
+            curve_links.append(self.tg_curves(i + 1, scenario, backend, points))
             means = [100 * points[x].rates["success_rate"][0] for x in xs]
             stds = [100 * (points[x].rates["success_rate"][1] or 0.0) for x in xs]
             label = f"line {i + 1}: {scenario} ({backend}), {rest[0]}"  # rest[0]: the agent
@@ -1059,7 +1082,9 @@ class _Report:
                  "without one on the same settings; where it was not run at T_G 0, that preset's runs are the "
                  "point (the method column names them).", "",
                  _md(["line", "scenario", "backend", "T_G", "method", "seeds", "success %"], rows), "",
-                 "![test success vs T_G](tg_success.png)", "", f"CSV: `{name}`.", "")
+                 "![test success vs T_G](tg_success.png)", "", f"CSV: `{name}`.", "",
+                 "Training curves of each line's runs, one curve per T_G (the mean over its seeds, as in the "
+                 "training curves below):", "", *[f"![{alt}]({png})" for alt, png in curve_links if png], "")
 
     def slt_question(self) -> None:
         """With the SLT and without it (the paper's Proposed against MST): per scenario where
