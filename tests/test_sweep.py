@@ -81,6 +81,21 @@ def test_dry_run_lists_trials_and_hours(tmp_path):
         select(sweep.trials, ["colour=red"])
 
 
+def test_a_variant_can_have_its_own_steps_per_s(tmp_path):
+    """A longer SLT horizon costs more per step: `agent/variant` rates price each variant's
+    trials, the agent's the rest; a key naming neither is an error."""
+    spec = tmp_path / "s.toml"
+    head = ("[grid]\nagents=['scenerep']\nscenarios=['overtake']\nseeds=[0]\n[train]\nsteps=3600\n"
+            "[[variants]]\nname='short'\nsettings={slt_horizon=1}\n"
+            "[[variants]]\nname='long'\nsettings={slt_horizon=5}\n")
+    spec.write_text(head + "[estimate]\nsteps_per_s={scenerep=1, 'scenerep/long'=0.5}\n")
+    sweep = load_sweep(spec)
+    assert "expected: 3.0 CPU-hours" in plan(tmp_path / "out", sweep, sweep.trials)  # 1 h + 2 h
+    spec.write_text(head + "[estimate]\nsteps_per_s={'scenerep/lnog'=0.5}\n")
+    with pytest.raises(ValueError, match=r"names no agent or agent/variant.*lnog.*valid: scenerep, scenerep/long"):
+        load_sweep(spec)
+
+
 def _descendants(pid: int) -> list[int]:
     import psutil  # comes with ray
 

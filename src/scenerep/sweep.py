@@ -22,7 +22,7 @@ A spec (see experiments/*.toml):
                  [settings.<agent>] for one agent only
     [evaluate]   checkpoints (best, last), split, episodes
     [resources]  cpus_per_trial, gpus_per_trial
-    [estimate]   steps_per_s per agent (measured figures, for --dry-run)
+    [estimate]   steps_per_s per agent, or per `agent/variant` (measured figures, for --dry-run)
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import json
 import os
 import time
 import tomllib
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -192,9 +192,13 @@ def load_sweep(path: str | Path) -> Sweep:
                         trial_configs(trial)  # a bad value fails now, not hours into the sweep
                     trials.append(trial)
     resources = spec.get("resources") or {}
+    rates = {k: float(v) for k, v in (spec.get("estimate") or {}).get("steps_per_s", {}).items()}
+    keys = {t.agent for t in trials} | {rate_key(t) for t in trials}
+    if set(rates) - keys:
+        raise ValueError(f"{path}: [estimate] steps_per_s names no agent or agent/variant of the grid: "
+                         f"{sorted(set(rates) - keys)}; valid: {', '.join(sorted(keys))}")
     return Sweep(spec.get("name") or path.stem, path, trials, float(resources.get("cpus_per_trial", 1.0)),
-                 float(resources.get("gpus_per_trial", 0.0)),
-                 {k: float(v) for k, v in (spec.get("estimate") or {}).get("steps_per_s", {}).items()}, spec)
+                 float(resources.get("gpus_per_trial", 0.0)), rates, spec)
 
 
 def trial_configs(trial: Trial) -> tuple[TrainConfig, Any]:
@@ -293,6 +297,17 @@ def run_trial(root: Path, trial: Trial, device: str | None = None, progress: boo
 
 
 # ---------------------------------------------------------------------- planning
+def rate_key(trial: Trial) -> str:
+    """The [estimate] steps_per_s key of a trial's own rate: `agent/variant` (a variant can
+    cost more per step, e.g. a longer SLT horizon), else the agent."""
+    return f"{trial.agent}/{trial.variant}" if trial.variant else trial.agent
+
+
+def trial_rate(rates: Mapping[str, float], trial: Trial) -> float | None:
+    """A trial's steps/s: its variant's (`rate_key`) where known, else its agent's."""
+    return rates.get(rate_key(trial)) or rates.get(trial.agent)
+
+
 def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[float, dict[str, float]]:
     """CPU-hours still to train, from each agent's steps/s: measured in this sweep's own
     trials (median of the later half of their progress.csv `steps_per_s`), else the
@@ -307,14 +322,14 @@ def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[f
             with open(p, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if r.get("steps_per_s")]
             # the later half of a run's rows: past its warm-up, which runs at the simulator's speed
-            measured.setdefault(t.agent, []).extend(float(r["steps_per_s"]) for r in rows[len(rows) // 2:])
+            measured.setdefault(rate_key(t), []).extend(float(r["steps_per_s"]) for r in rows[len(rows) // 2:])
     rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in measured.items() if v}}
     hours = 0.0
     for t in trials:
         if not t.learned or trial_status(root, t) == "done":
             continue
         remaining = int(t.train.get("steps", TrainConfig.steps)) - trained_steps(trial_dir(root, t) / "run")
-        rate = rates.get(t.agent)
+        rate = trial_rate(rates, t)
         if rate:
             hours += remaining / rate / 3600 * sweep.cpus_per_trial
     return hours, rates
@@ -327,7 +342,7 @@ def plan(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> str:
         steps = t.train.get("steps", TrainConfig.steps) if t.learned else "-"
         lines.append(f"  {t.id:<40} {trial_status(root, t):<22} steps {steps}")
     hours, rates = estimate_hours(root, sweep, trials)
-    unknown = sorted({t.agent for t in trials if t.learned and t.agent not in rates})
+    unknown = sorted({t.agent for t in trials if t.learned and trial_rate(rates, t) is None})
     lines.append(f"expected: {hours:.1f} CPU-hours of training at steps/s " +
                  (", ".join(f"{a} {r:.3g}" for a, r in sorted(rates.items())) or "(none measured)") +
                  (f"; no steps/s known for {', '.join(unknown)} (add [estimate] steps_per_s)" if unknown else ""))

@@ -433,6 +433,8 @@ def _evaluated(run: RunInfo, trial: Trial) -> bool:
 
 def plan_cells(found: Found, sweep: Sweep) -> list[PlannedCell]:
     """The sweep's cells in its order, each with the seeds `found` holds done or started."""
+    from scenerep.sweep import trial_rate
+
     cells: dict[tuple, PlannedCell] = {}
     for trial in sweep.trials:
         backend = str(trial.train.get("backend", "highway"))
@@ -440,7 +442,7 @@ def plan_cells(found: Found, sweep: Sweep) -> list[PlannedCell]:
         cell = cells.get(key)
         if cell is None:
             cell = cells[key] = PlannedCell(trial.agent, trial.variant, trial.scenario, backend, 0, [],
-                                            steps_per_s=sweep.steps_per_s.get(trial.agent))
+                                            steps_per_s=trial_rate(sweep.steps_per_s, trial))
         traffic = _traffic_of(trial)
         if not trial.learned:
             cell.evaluated = cell.evaluated or any(
