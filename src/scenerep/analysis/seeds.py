@@ -188,8 +188,9 @@ def variant_labels(agent: str, settings: list[dict[str, object]], defaults: dict
     """One method name per settings dict of one agent: the agent, plus each setting that
     differs between the dicts (`differing_settings`), or that the agent's preset sets
     (`PRESET_DEFAULTS`), and is not at its default, e.g. `scenerep (init_alpha 0.1)`. Two
-    dicts that differ get two names (where they differ, at least one is off its default). `defaults` adds to today's (e.g. traffic keys:
-    "default"); `skip` names settings shown elsewhere (the backend: one table each)."""
+    dicts that differ get two names (where they differ, at least one is off its default).
+    `defaults` adds to today's (e.g. traffic keys: "default"); `skip` names settings shown
+    elsewhere (the backend: one table each)."""
     from scenerep.registry import PRESET_DEFAULTS
 
     # A preset's own defaults name it: a run off one is labelled so even where all its runs
