@@ -681,6 +681,20 @@ def _trains_alike(with_slt: dict[str, object], plain: dict[str, object]) -> bool
     return rest(with_slt) == rest(plain)
 
 
+def _seed_count(n: int) -> str:
+    return f"{n} seed{'s' if n != 1 else ''}"
+
+
+def _success_curves(groups: dict[str, list[RunInfo]]) -> tuple[Any, dict[str, tuple]]:
+    """A step grid of 200 points over the longest run, and per label the `mean_curve` of its
+    runs' training success on it (Fig. 8 and the T_G figure's curves)."""
+    import numpy as np
+
+    grid = np.linspace(0, max(r.steps for runs in groups.values() for r in runs), 201)[1:]
+    return grid, {label: mean_curve([curve_on_grid(r.progress, "success_rate", grid) for r in runs])
+                  for label, runs in groups.items()}
+
+
 class _Report:
     """Builds report.md section by section from what `discover` found."""
 
@@ -1003,20 +1017,15 @@ class _Report:
     def tg_curves(self, line: int, scenario: str, backend: str, points: dict[int, Cell]) -> tuple[str, str | None]:
         """One T_G line's training success curves, a curve per T_G: (alt text, PNG name), or no
         PNG where none of its runs logs a training curve."""
-        import numpy as np
-
-        runs = {x: [self.run_of[r.path] for r in c.results if r.path in self.run_of] for x, c in points.items()}
-        runs = {x: [r for r in rs if r.has_curve] for x, rs in runs.items()}
+        groups = {}
+        for x in sorted(points):
+            runs = [run for r in points[x].results if (run := self.run_of.get(r.path)) and run.has_curve]
+            if runs:
+                groups[f"T_G {x}, {points[x].key['agent']} ({_seed_count(len(runs))})"] = runs
         alt = f"training curves of T_G line {line}"
-        if not any(runs.values()):
+        if not groups:
             return alt, None
-        grid = np.linspace(0, max(r.steps for rs in runs.values() for r in rs), 201)[1:]
-        curves = {}
-        for x in sorted(runs):
-            if runs[x]:
-                n = len(runs[x])
-                curves[f"T_G {x}, {points[x].key['agent']} ({n} seed{'s' if n != 1 else ''})"] = mean_curve(
-                    [curve_on_grid(r.progress, "success_rate", grid) for r in runs[x]])
+        grid, curves = _success_curves(groups)
         png = self.out / f"tg_curves_line{line}.png"
         plot_mean_curves(grid, curves, png, f"T_G line {line}: {scenario} ({backend} backend)")
         self.files.append(png)
@@ -1180,8 +1189,6 @@ class _Report:
     def curves(self) -> None:
         """Training success per scenario (Fig. 8): mean and standard error over seeds of each
         method's 20-episode training window, interpolated on a common step grid."""
-        import numpy as np
-
         self.add("## Training curves (Fig. 8)", "",
                  "Training success rate (progress.csv `success_rate`: the last 20 training episodes) against "
                  "agent steps; per method the mean over its seeds and a ±1 standard-error band (two seeds or "
@@ -1194,13 +1201,16 @@ class _Report:
         no_curve = sorted(self.show(run.path) for run in self.found.runs if not run.has_curve)
         for backend, scenario in sorted(by_scene, key=lambda k: (self.backends.index(k[0]), _scenario_rank(k[1]))):
             runs = by_scene[(backend, scenario)]
-            grid = np.linspace(0, max(r.steps for r in runs), 201)[1:]
             methods = {r.method: r.agent for r in runs}
-            curves, rows = {}, []
+            groups, label_of = {}, {}
             for m in _method_order(methods):
                 members = sorted((r for r in runs if r.method == m), key=lambda r: r.seed)
-                mean, se, n = mean_curve([curve_on_grid(r.progress, "success_rate", grid) for r in members])
-                curves[f"{m} ({len(members)} seed{'s' if len(members) != 1 else ''})"] = (mean, se, n)
+                label_of[m] = f"{m} ({_seed_count(len(members))})"
+                groups[label_of[m]] = members
+            grid, curves = _success_curves(groups)
+            rows = []
+            for m, label in label_of.items():
+                mean, se, n = curves[label]
                 rows += [[m, int(g), int(k), float(a), None if math.isnan(b) else float(b)]
                          for g, a, b, k in zip(grid, mean, se, n) if not math.isnan(a)]
             png = self.out / f"curves_{backend}_{scenario}.png"
