@@ -103,7 +103,11 @@ def test_sac_baseline_losses_move_their_own_parameters(name):
 def test_preset_defaults_reach_the_config():
     assert default_config("drq").batch_size == 128 and default_config("drq").init_alpha == 0.1
     assert default_config("drq", batch_size=16).batch_size == 16
-    assert default_config("sac-lstm").augment is False and default_config("scenerep").augment is True
+    assert default_config("sac-lstm").augment is False and default_config("mst").augment is True
+    # scenerep: the best SLT setting measured (the authors' trained one); Table II's T_G 3 on flags
+    sr = default_config("scenerep")
+    assert (sr.slt_target, sr.slt_horizon, sr.augment, sr.slt_target_augment) == ("momentum", 10, False, False)
+    assert default_config("scenerep", slt_horizon=3).slt_horizon == 3
 
 
 # --------------------------------------------------------------------- DrQ's shift

@@ -14,7 +14,7 @@ from scenerep.collect import record_episode
 from scenerep.data.episodes import EpisodeDataset
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.evaluation import evaluate
-from scenerep.registry import IMAGE_AGENTS, PRESETS, build_agent, default_config, make_trainer
+from scenerep.registry import IMAGE_AGENTS, PRESET_DEFAULTS, PRESETS, build_agent, default_config, make_trainer
 from scenerep.runs import RunPolicy
 from scenerep.scene.raster import RasterConfig
 from scenerep.training.config import TrainConfig
@@ -95,7 +95,14 @@ def _trained_success(tmp_path, preset: str, overrides: dict | None = None) -> fl
     return overtake_success(trainer.agent, preset)
 
 
-@pytest.mark.parametrize("preset", [*PRESETS, "ppo"])
+#: The presets that train differently: one with the same parts and the same defaults as an
+#: earlier one (`scenerep-authors`, while `scenerep` defaults to its setting) is that one's run.
+DISTINCT = [p for i, p in enumerate(PRESETS)
+            if all((PRESETS[q], PRESET_DEFAULTS.get(q)) != (PRESETS[p], PRESET_DEFAULTS.get(p))
+                   for q in list(PRESETS)[:i])]
+
+
+@pytest.mark.parametrize("preset", [*DISTINCT, "ppo"])
 def test_preset_beats_random_by_margin(tmp_path, preset, random_success):
     """Every agent trained online (Scene-Rep, its ablations, SAC-LSTM, DrQ, PPO)."""
     success = _trained_success(tmp_path, preset)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,7 @@ import pytest
 from scenerep.analysis.report import build_report, discover, load_paper
 from scenerep.cli.report import add_parser
 from scenerep.evaluation import wilson_interval
+from scenerep.registry import LEARNED, default_config
 from scenerep.runs import flat_settings
 
 REPS = 200  # bootstrap resamples: enough to test, fast
@@ -25,6 +27,11 @@ def _rliable_imports() -> bool:
     return True
 
 
+def _agent_defaults(agent: str) -> dict:
+    """The agent section a run of `agent` at its defaults saves (its preset's own included)."""
+    return json.loads(json.dumps(asdict(default_config(agent)))) if agent in LEARNED else {}
+
+
 def _run(root: Path, agent: str, scenario: str, seed: int, steps: int = 1000, success: float = 0.5,
          traffic: dict | None = None, layout: str = "run", **agent_settings) -> Path:
     """A run folder: config.json and progress.csv (success rate `success` at every row).
@@ -34,7 +41,7 @@ def _run(root: Path, agent: str, scenario: str, seed: int, steps: int = 1000, su
     run.mkdir(parents=True)
     cfg = {"train": {"agent": agent, "scenario": scenario, "backend": "highway", "seed": seed, "steps": steps,
                      "out": str(run), "backend_kwargs": dict(traffic or {})},
-           "agent": {"lr": 1e-4, "init_alpha": 1.0, **agent_settings},
+           "agent": {**_agent_defaults(agent), "lr": 1e-4, "init_alpha": 1.0, **agent_settings},
            "env": {"scenario": scenario, "backend": "highway", "backend_kwargs": dict(traffic or {})}}
     (run / "config.json").write_text(json.dumps(cfg))
     with open(run / "progress.csv", "w", newline="") as f:
@@ -135,13 +142,13 @@ def test_variants_ablations_tg_and_the_aggregate(tmp_path):
     summary = build_report([root], tmp_path / "report", reps=REPS)
     md = summary.path.read_text()
     methods = {r["method"] for r in _rows(tmp_path / "report" / "table3_test_best.csv")}
-    # init_alpha 0.1 is every scenerep run's: only slt_horizon tells them apart (5 is off its default, 3)
+    # init_alpha 0.1 is every scenerep run's: only slt_horizon tells them apart (5 is off its default, 10)
     assert methods == {"scenerep", "scenerep (slt_horizon 5)", "mst", "mst-no-routes"}
     ablation = {r["method"]: r for r in _rows(tmp_path / "report" / "table5_test_best.csv")}
     assert ablation["mst-no-routes"]["paper_column"] == "N" and ablation["mst-no-routes"]["paper_success"] == "56"
     assert ablation["mst"]["paper_column"] == "MST" and "## Table V: ablations" in md
     tg = _rows(tmp_path / "report" / "tg_success.csv")
-    assert [(r["slt_horizon"], float(r["success_mean"])) for r in tg] == [("3", 70.0), ("5", 80.0)]
+    assert [(r["slt_horizon"], float(r["success_mean"])) for r in tg] == [("5", 80.0), ("10", 70.0)]
     assert (tmp_path / "report" / "tg_success.png").exists()
     assert (tmp_path / "report" / "tg_curves_line1.png").exists() and "](tg_curves_line1.png)" in md
     from scenerep.analysis.report import slt_readme_block
@@ -399,7 +406,8 @@ def test_the_slt_question_compares_settings_with_and_without_the_slt(tmp_path):
     assert set(rows) == {"scenerep", "mst", "scenerep-authors"} and {r["scenario"] for r in rows.values()} == {
         "left_turn"}
     sr, ms, au = rows["scenerep"], rows["mst"], rows["scenerep-authors"]
-    assert sr["slt"] == "True" and sr["slt_target"] == "online" and sr["slt_horizon"] == "3"
+    # scenerep at its defaults: the authors' setting, the best measured (registry.PRESET_DEFAULTS)
+    assert (sr["slt"], sr["slt_target"], sr["slt_horizon"], sr["augment"]) == ("True", "momentum", "10", "False")
     assert float(sr["best_success_mean"]) == pytest.approx(70) and float(sr["last_success_mean"]) == pytest.approx(60)
     assert sr["commits"] == "abcdef0" and ms["commits"] == ""  # config.json's git_commit, short
     assert ms["slt"] == "False" and ms["last_seeds"] == "" and float(ms["best_success_mean"]) == pytest.approx(86)
@@ -427,14 +435,19 @@ def test_the_slt_question_compares_settings_with_and_without_the_slt(tmp_path):
     assert "No scenario has evaluated runs both with" in slt_readme_block("# Results report\n\n## Table III\n")
 
 
+#: `scenerep` as Table II and Algorithm 1 read (its defaults before the SLT issue settled them):
+#: online targets, both views rotated.
+TABLE2_SLT = dict(slt_target="online", augment=True, slt_target_augment=True)
+
+
 def test_each_agent_with_the_slt_gets_its_own_tg_line(tmp_path):
     root = tmp_path / "runs"
     authors = dict(slt_target="momentum", augment=False, slt_target_augment=False)  # as its config says
     for horizon, successes in ((3, 30), (10, 40)):
         _evaluate(_run(root, "scenerep-authors", "roundabout_c", 0, slt_horizon=horizon, **authors), successes)
-        _evaluate(_run(root, "scenerep", "roundabout_c", 0, slt_horizon=horizon), successes - 20)
+        _evaluate(_run(root, "scenerep", "roundabout_c", 0, slt_horizon=horizon, **TABLE2_SLT), successes - 20)
     # No SLT, so no line of their own; each is T_G 0 of the SLT preset it trains alike with
-    _evaluate(_run(root, "mst", "roundabout_c", 0), 5)  # scenerep's settings (rotation on)
+    _evaluate(_run(root, "mst", "roundabout_c", 0), 5)  # the Table II scenerep's settings (rotation on)
     _evaluate(_run(root, "mst", "roundabout_c", 0, augment=False), 10)  # scenerep-authors' (rotation off)
     _evaluate(_run(root, "mst", "roundabout_c", 0, augment=False, n_step=4), 45)  # neither's
     build_report([root], tmp_path / "report", reps=REPS)
@@ -442,7 +455,9 @@ def test_each_agent_with_the_slt_gets_its_own_tg_line(tmp_path):
     for r in _rows(tmp_path / "report" / "tg_success.csv"):
         lines.setdefault(r["line"], []).append((r["slt_horizon"], r["method"], float(r["success_mean"])))
     assert sorted(lines.values()) == [
-        [("0", "mst", 10.0), ("3", "scenerep", 20.0), ("10", "scenerep (slt_horizon 10)", 40.0)],
+        [("0", "mst", 10.0),
+         ("3", "scenerep (slt_horizon 3, slt_target online, augment True, slt_target_augment True)", 20.0),
+         ("10", "scenerep (slt_target online, augment True, slt_target_augment True)", 40.0)],
         [("0", "mst (augment False)", 20.0), ("3", "scenerep-authors (slt_horizon 3)", 60.0),
          ("10", "scenerep-authors", 80.0)]]
 

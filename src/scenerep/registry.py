@@ -63,8 +63,11 @@ def without_slt(agent: str) -> str | None:
     return next((name for name, f in PRESETS.items() if f == plain), None)
 
 
-#: Settings where a baseline's own paper differs from Table II (`original-code.md`);
-#: applied as the defaults of that agent, still overridable on the CLI. A report labels a
+#: The SLT settings of the authors' trained vector-state script (`original-code.md`).
+AUTHORS_SLT: dict[str, Any] = dict(slt_target="momentum", slt_horizon=10, augment=False, slt_target_augment=False)
+#: Settings where an agent's defaults differ from Table II: a baseline's own paper, the
+#: authors' code (`original-code.md`) or, for `scenerep`, a measurement; applied as the
+#: defaults of that agent, still overridable on the CLI. A report labels a
 #: run by each of these it is off (`analysis.seeds.variant_labels`).
 PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
     "sac-lstm": dict(augment=False),  # plain SAC: upsilon is part of the Scene-Rep method
@@ -73,7 +76,15 @@ PRESET_DEFAULTS: dict[str, dict[str, Any]] = {
     # The SLT as the authors' vector-state script trained it (smarts/train_sac_map.py at
     # dba3714: random_aug False, future_steps 10): targets from the critic's Polyak target
     # encoder and a momentum projector, T_G = 10, no rotation of any view.
-    "scenerep-authors": dict(slt_target="momentum", slt_horizon=10, augment=False, slt_target_augment=False),
+    "scenerep-authors": AUTHORS_SLT,
+    # `scenerep` (and its no-routes ablation) default to the best SLT setting measured over
+    # two seeds on the left turn (the SLT issue; docs/experiments/slt.md): today the authors'
+    # (65 +- 24% at the best checkpoint, against 61 +- 7 with momentum targets and rotation
+    # and 56 +- 0 with online targets, T_G 3 and rotation, Table II's and Algorithm 1's
+    # reading of the paper, which `--slt-target online --slt-horizon 3 --augment
+    # --slt-target-augment` still trains).
+    "scenerep": AUTHORS_SLT,
+    "slt-no-routes": AUTHORS_SLT,
 }
 
 #: Rule-based agents -> their driver settings (`random` has none: it ignores the scene).

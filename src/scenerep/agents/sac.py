@@ -102,7 +102,8 @@ class SACConfig(DictConfig):
     """Gradient-norm clip applied per optimiser (authors' value)."""
     # --- SLT (Section III-D) ---
     slt_horizon: int = 3
-    """T_G = T_f: future steps predicted by the sequential latent transformer."""
+    """T_G = T_f: future steps predicted by the sequential latent transformer (Table II:
+    3; the SLT presets default to the authors' trained 10)."""
     slt_projector_hidden: int = 128
     """Hidden width of the projector MLP Theta (authors: 2 x width)."""
     slt_projector_batchnorm: bool = False
@@ -113,7 +114,8 @@ class SACConfig(DictConfig):
     encoder and projector on view 2, gradient stopped) or `momentum` (what the authors'
     vector-state script trained, and SPR / BYOL's guard against targets that collapse onto
     one direction: the Polyak-averaged target encoder and an averaged copy of the
-    projector). The preset `scenerep-authors` is their whole trained setting."""
+    projector). The presets `scenerep` and `scenerep-authors` default to their whole
+    trained setting (`registry.AUTHORS_SLT`), the best measured."""
     slt_lr_scale: float = 1.0
     """The SLT optimiser's learning rate as a multiple of `lr` (1: the paper's one rate for
     all). Its Adam steps move the shared encoder as far as the critic's do, whatever the
