@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from scenerep.sweep import load_sweep, plan, select, trial_dir
+from scenerep.sweep import estimate_hours, load_sweep, plan, select, trial_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
@@ -94,6 +94,30 @@ def test_a_variant_can_have_its_own_steps_per_s(tmp_path):
     spec.write_text(head + "[estimate]\nsteps_per_s={'scenerep/lnog'=0.5}\n")
     with pytest.raises(ValueError, match=r"names no agent or agent/variant.*lnog.*valid: scenerep, scenerep/long"):
         load_sweep(spec)
+
+
+def test_a_scenario_can_cost_more_per_step(tmp_path):
+    """`scenario_cost` divides a rate for that scenario's trials (roundabout C steps at about
+    half the left turn's rate), and a finished trial's measured rate is scaled back by it."""
+    spec = tmp_path / "s.toml"
+    head = "[grid]\nagents=['mst']\nscenarios=['overtake', 'left_turn']\nseeds=[0]\n[train]\nsteps=3600\n"
+    spec.write_text(head + "[estimate]\nsteps_per_s={mst=1}\nscenario_cost={left_turn=2}\n")
+    sweep = load_sweep(spec)
+    text = plan(tmp_path / "out", sweep, sweep.trials)
+    assert "expected: 3.0 CPU-hours" in text and "left_turn x2 per step" in text  # 1 h + 2 h
+    # a left-turn trial measured at 4 steps/s: 8 on the rates' scenario, so overtake's 3600
+    # steps take 450 s; the left turn (no checkpoint, all its steps still to train) 900 s
+    lt = next(t for t in sweep.trials if t.scenario == "left_turn")
+    run = tmp_path / "out" / "trials" / lt.id / "run"
+    run.mkdir(parents=True)
+    (run / "progress.csv").write_text("step,steps_per_s\n1800,4\n3600,4\n")
+    hours, rates = estimate_hours(tmp_path / "out", sweep, sweep.trials)
+    assert rates["mst"] == 8 and hours == pytest.approx((900 + 450) / 3600)
+    for bad, match in (("{lefturn=2}", r"scenario_cost names no scenario.*lefturn.*valid: left_turn, overtake"),
+                       ("{left_turn=0}", "must be > 0")):
+        spec.write_text(head + f"[estimate]\nscenario_cost={bad}\n")
+        with pytest.raises(ValueError, match=match):
+            load_sweep(spec)
 
 
 def _descendants(pid: int) -> list[int]:

@@ -22,7 +22,9 @@ A spec (see experiments/*.toml):
                  [settings.<agent>] for one agent only
     [evaluate]   checkpoints (best, last), split, episodes
     [resources]  cpus_per_trial, gpus_per_trial
-    [estimate]   steps_per_s per agent, or per `agent/variant` (measured figures, for --dry-run)
+    [estimate]   steps_per_s per agent, or per `agent/variant` (measured figures, for --dry-run);
+                 scenario_cost: how many times a step of a scenario costs a step of the one
+                 the rates were measured on (default 1)
 """
 
 from __future__ import annotations
@@ -102,6 +104,9 @@ class Sweep:
     gpus_per_trial: float = 0.0
     steps_per_s: dict[str, float] = field(default_factory=dict)
     spec: dict[str, Any] = field(default_factory=dict)
+    scenario_cost: dict[str, float] = field(default_factory=dict)
+    """Scenario -> a step's cost relative to the scenario `steps_per_s` was measured on (a
+    longer road, more traffic: roundabout C steps at about half the left turn's rate)."""
 
 
 def _list(spec: dict, key: str, path: Path) -> list:
@@ -192,13 +197,21 @@ def load_sweep(path: str | Path) -> Sweep:
                         trial_configs(trial)  # a bad value fails now, not hours into the sweep
                     trials.append(trial)
     resources = spec.get("resources") or {}
-    rates = {k: float(v) for k, v in (spec.get("estimate") or {}).get("steps_per_s", {}).items()}
+    estimate = spec.get("estimate") or {}
+    rates = {k: float(v) for k, v in estimate.get("steps_per_s", {}).items()}
     keys = {t.agent for t in trials} | {rate_key(t) for t in trials}
     if set(rates) - keys:
         raise ValueError(f"{path}: [estimate] steps_per_s names no agent or agent/variant of the grid: "
                          f"{sorted(set(rates) - keys)}; valid: {', '.join(sorted(keys))}")
+    costs = {k: float(v) for k, v in estimate.get("scenario_cost", {}).items()}
+    scenarios = sorted({t.scenario for t in trials})
+    if set(costs) - set(scenarios):
+        raise ValueError(f"{path}: [estimate] scenario_cost names no scenario of the grid: "
+                         f"{sorted(set(costs) - set(scenarios))}; valid: {', '.join(scenarios)}")
+    if any(not c > 0 for c in costs.values()):
+        raise ValueError(f"{path}: [estimate] scenario_cost must be > 0, got {costs}")
     return Sweep(spec.get("name") or path.stem, path, trials, float(resources.get("cpus_per_trial", 1.0)),
-                 float(resources.get("gpus_per_trial", 0.0)), rates, spec)
+                 float(resources.get("gpus_per_trial", 0.0)), rates, spec, costs)
 
 
 def trial_configs(trial: Trial) -> tuple[TrainConfig, Any]:
@@ -303,9 +316,12 @@ def rate_key(trial: Trial) -> str:
     return f"{trial.agent}/{trial.variant}" if trial.variant else trial.agent
 
 
-def trial_rate(rates: Mapping[str, float], trial: Trial) -> float | None:
-    """A trial's steps/s: its variant's (`rate_key`) where known, else its agent's."""
-    return rates.get(rate_key(trial)) or rates.get(trial.agent)
+def trial_rate(rates: Mapping[str, float], trial: Trial,
+               scenario_cost: Mapping[str, float] | None = None) -> float | None:
+    """A trial's steps/s: its variant's (`rate_key`) where known, else its agent's, divided
+    by its scenario's cost (`Sweep.scenario_cost`, default 1)."""
+    rate = rates.get(rate_key(trial)) or rates.get(trial.agent)
+    return rate / (scenario_cost or {}).get(trial.scenario, 1.0) if rate else None
 
 
 def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[float, dict[str, float]]:
@@ -321,15 +337,18 @@ def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[f
         if p.exists():
             with open(p, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if r.get("steps_per_s")]
-            # the later half of a run's rows: past its warm-up, which runs at the simulator's speed
-            measured.setdefault(rate_key(t), []).extend(float(r["steps_per_s"]) for r in rows[len(rows) // 2:])
+            # the later half of a run's rows: past its warm-up, which runs at the simulator's
+            # speed; times its scenario's cost, the rate on the scenario the others are given for
+            cost = sweep.scenario_cost.get(t.scenario, 1.0)
+            measured.setdefault(rate_key(t), []).extend(float(r["steps_per_s"]) * cost
+                                                        for r in rows[len(rows) // 2:])
     rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in measured.items() if v}}
     hours = 0.0
     for t in trials:
         if not t.learned or trial_status(root, t) == "done":
             continue
         remaining = int(t.train.get("steps", TrainConfig.steps)) - trained_steps(trial_dir(root, t) / "run")
-        rate = trial_rate(rates, t)
+        rate = trial_rate(rates, t, sweep.scenario_cost)
         if rate:
             hours += remaining / rate / 3600 * sweep.cpus_per_trial
     return hours, rates
@@ -343,8 +362,9 @@ def plan(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> str:
         lines.append(f"  {t.id:<40} {trial_status(root, t):<22} steps {steps}")
     hours, rates = estimate_hours(root, sweep, trials)
     unknown = sorted({t.agent for t in trials if t.learned and trial_rate(rates, t) is None})
+    costs = "".join(f", {s} x{c:.3g} per step" for s, c in sorted(sweep.scenario_cost.items()))
     lines.append(f"expected: {hours:.1f} CPU-hours of training at steps/s " +
-                 (", ".join(f"{a} {r:.3g}" for a, r in sorted(rates.items())) or "(none measured)") +
+                 (", ".join(f"{a} {r:.3g}" for a, r in sorted(rates.items())) or "(none measured)") + costs +
                  (f"; no steps/s known for {', '.join(unknown)} (add [estimate] steps_per_s)" if unknown else ""))
     return "\n".join(lines)
 

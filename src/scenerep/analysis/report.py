@@ -442,7 +442,7 @@ def plan_cells(found: Found, sweep: Sweep) -> list[PlannedCell]:
         cell = cells.get(key)
         if cell is None:
             cell = cells[key] = PlannedCell(trial.agent, trial.variant, trial.scenario, backend, 0, [],
-                                            steps_per_s=trial_rate(sweep.steps_per_s, trial))
+                                            steps_per_s=trial_rate(sweep.steps_per_s, trial, sweep.scenario_cost))
         traffic = _traffic_of(trial)
         if not trial.learned:
             cell.evaluated = cell.evaluated or any(
