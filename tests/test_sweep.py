@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from scenerep.sweep import estimate_hours, load_sweep, plan, select, trial_dir
+from scenerep.sweep import done_records, estimate_hours, load_sweep, plan, select, trial_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
@@ -118,6 +118,18 @@ def test_a_scenario_can_cost_more_per_step(tmp_path):
         spec.write_text(head + f"[estimate]\nscenario_cost={bad}\n")
         with pytest.raises(ValueError, match=match):
             load_sweep(spec)
+
+
+def test_a_stopped_sweep_names_its_unfinished_trials(tmp_path):
+    """Stopped mid-run, Ray Tune returns without a trial error: the sweep says which trials
+    are unfinished and how to resume them, not that a DONE file is missing."""
+    sweep = load_sweep(SMOKE)
+    first, *rest = sweep.trials
+    (tmp_path / "trials" / first.id).mkdir(parents=True)
+    (tmp_path / "trials" / first.id / "DONE").write_text('{"trial": "x"}')
+    with pytest.raises(RuntimeError, match=rf"{len(rest)} trial\(s\) unfinished \({rest[0].id}.*the same command resumes"):
+        done_records(tmp_path, sweep.trials)
+    assert done_records(tmp_path, [first]) == [{"trial": "x"}]
 
 
 def _descendants(pid: int) -> list[int]:

@@ -419,4 +419,14 @@ def run_sweep(sweep: Sweep, root: Path, trials: Sequence[Trial], *, address: str
         errors = [r.error for r in results if r.error is not None]
         if errors:
             raise RuntimeError(f"{len(errors)} trial(s) failed; first: {errors[0]}")
+    return done_records(root, trials)
+
+
+def done_records(root: Path, trials: Sequence[Trial]) -> list[dict[str, Any]]:
+    """The DONE records of `trials`; an error naming the unfinished ones if any has none (a
+    sweep stopped with Ctrl-C or SIGTERM: Ray Tune returns without a trial error)."""
+    unfinished = [t.id for t in trials if not (trial_dir(root, t) / "DONE").exists()]
+    if unfinished:
+        raise RuntimeError(f"sweep stopped with {len(unfinished)} trial(s) unfinished ({', '.join(unfinished)}); "
+                           f"the same command resumes them from their checkpoints")
     return [json.loads((trial_dir(root, t) / "DONE").read_text()) for t in trials]
