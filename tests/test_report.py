@@ -462,6 +462,31 @@ def test_each_agent_with_the_slt_gets_its_own_tg_line(tmp_path):
          ("10", "scenerep-authors", 80.0)]]
 
 
+def test_a_plans_tg_sweep_draws_its_line_from_one_horizon_and_the_no_slt_twin(tmp_path):
+    """One SLT horizon is a T_G line only where a plan's T_G sweep asks for it: then its
+    T_G 0 is the no-SLT twin's run; the other SLT runs at one horizon stay out of the figure."""
+    spec = tmp_path / "plan.toml"
+    spec.write_text('name = "tg"\n[grid]\nagents = ["scenerep-authors"]\nscenarios = ["left_turn"]\nseeds = [0]\n'
+                    '[[variants]]\nname = "tg0"\nsettings = { slt_horizon = 0 }\n'
+                    '[[variants]]\nname = "tg3"\nsettings = { slt_horizon = 3 }\n'
+                    '[train]\nsteps = 1000\n[settings]\nlr = 1e-4\ninit_alpha = 1.0\nn_step = 4\n'
+                    '[evaluate]\ncheckpoints = ["best"]\n')
+    root = tmp_path / "runs"
+    authors = dict(slt_target="momentum", augment=False, slt_target_augment=False)
+    _evaluate(_run(root, "scenerep-authors", "left_turn", 0, slt_horizon=3, n_step=4, **authors), 30)
+    _evaluate(_run(root, "mst", "left_turn", 0, augment=False, n_step=4), 40)  # its T_G 0
+    _evaluate(_run(root, "scenerep", "left_turn", 0, slt_horizon=3, **TABLE2_SLT), 20)  # no plan asks for it
+    _evaluate(_run(root, "mst", "left_turn", 0), 25)
+    build_report([root], tmp_path / "without", reps=REPS)
+    assert not (tmp_path / "without" / "tg_success.csv").exists()  # one horizon each: no line
+    build_report([root], tmp_path / "report", reps=REPS, plans=[spec])
+    rows = _rows(tmp_path / "report" / "tg_success.csv")
+    assert [(r["line"], r["slt_horizon"], r["method"], float(r["success_mean"])) for r in rows] == [
+        ("1", "0", "mst (augment False, n_step 4)", 80.0),
+        ("1", "3", "scenerep-authors (slt_horizon 3)", 60.0)]
+    assert (tmp_path / "report" / "tg_success.png").exists()
+
+
 def test_a_planned_tg0_trial_is_done_by_the_no_slt_presets_run_on_its_settings(tmp_path):
     """T_G 0 of an SLT preset trains exactly as its preset without the SLT (`test_training`), so
     the plan counts such a run, with the same settings otherwise, as that trial's."""

@@ -1014,6 +1014,20 @@ class _Report:
                 return d
         return None
 
+    def planned_tg(self, c: Cell) -> bool:
+        """Whether `c`'s runs train a trial of a plan's T_G sweep: a trial that sets
+        `slt_horizon` (as experiments/tg_sweep.toml's variants do), with the same settings and traffic."""
+        for sweep in self.plans:
+            for trial in sweep.trials:
+                if (trial.agent != c.key["agent"] or trial.scenario != c.key["scenario"]
+                        or "slt_horizon" not in trial.settings):
+                    continue
+                want, traffic = _trial_settings(trial), _traffic_of(trial)
+                if any((run := self.run_of.get(r.path)) is not None and _same_method(run, want, traffic)
+                       for r in c.results):
+                    return True
+        return False
+
     def tg_curves(self, line: int, scenario: str, backend: str, points: dict[int, Cell]) -> tuple[str, str | None]:
         """One T_G line's training success curves, a curve per T_G: (alt text, PNG name), or no
         PNG where none of its runs logs a training curve."""
@@ -1045,11 +1059,13 @@ class _Report:
             if "slt_horizon" in s:
                 rest = (agent, *(repr(s.get(k)) for k in others))  # the same agent and other settings: one line
                 series.setdefault((c.key["backend"], c.key["scenario"], rest), {})[int(s["slt_horizon"])] = c
-        series = {k: v for k, v in series.items() if len(v) >= 2}
+        # A line needs two horizons of its own, or one that a T_G sweep of a plan (`--plan`) asks for
+        series = {k: v for k, v in series.items() if len(v) >= 2 or any(map(self.planned_tg, v.values()))}
         for points in series.values():  # T_G 0 is the no-SLT preset on the same settings, where that was run
             twin = None if 0 in points else self.no_slt_twin(next(iter(points.values())))
             if twin is not None:
                 points[0] = twin
+        series = {k: v for k, v in series.items() if len(v) >= 2}
         if not series:
             return
         import matplotlib
@@ -1073,6 +1089,7 @@ class _Report:
                              _pm(*c.rates["success_rate"])])
                 rows_csv.append([i + 1, backend, scenario, x, c.key["method"], c.seeds,
                                  *_rate_columns(c, ("success_rate",))])
+        ax.set_xticks(sorted({0, 3, 5, 10, 20}.union(*(p.keys() for p in series.values()))))  # the paper's T_G
         ax.set_xlabel("SLT horizon T_G (steps)")
         ax.set_ylabel(f"{self.split} success % ({self.checkpoint})")
         ax.set_ylim(-2, 102)
