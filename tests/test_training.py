@@ -331,3 +331,27 @@ def test_an_slt_preset_at_horizon_zero_trains_exactly_as_mst(tmp_path):
         for k in sa:
             assert torch.equal(sa[k], sb[k]), f"{part}.{k}"
     assert torch.equal(a.log_alpha, b.log_alpha)
+
+
+@pytest.mark.parametrize("timeout, stored", [("truncate", (False, True)), ("terminal", (True, False))])
+def test_a_time_out_is_stored_as_a_truncation_or_as_the_authors_terminal_end(tmp_path, timeout, stored):
+    """`TrainConfig.timeout`: by default a time-out is a truncation (the learner bootstraps);
+    `terminal` stores it as an end worth 0, as the authors' training did. Other steps are untouched."""
+    cfg = TrainConfig(agent="mst", scenario="overtake", steps=70, seed=0, frame_skip=5, log_every=40,
+                      checkpoint_every=1, threads=1, overlap=False, timeout=timeout)
+    trainer = make_trainer(cfg, SACConfig(**{**TINY, "warmup_steps": 10_000}), tmp_path / "run", progress=False)
+    trainer.learner.act = lambda obs, step: np.array([-1.0, 0.0], np.float32)  # stand still until the limit
+    calls, store = [], trainer.learner.store
+
+    def recording_store(obs, action, reward, next_obs, terminated, truncated):
+        calls.append((terminated, truncated))
+        return store(obs, action, reward, next_obs, terminated, truncated)
+
+    trainer.learner.store = recording_store
+    trainer.train()
+    ends = [c for c in calls if any(c)]
+    assert len(ends) == 2 and set(ends) == {stored}  # 150 sim steps / 5 = 30 decisions per episode
+    buffer = trainer.learner.buffer
+    assert int(buffer.terminated.sum()) == (2 if timeout == "terminal" else 0)
+    with pytest.raises(ValueError, match="timeout"):
+        TrainConfig(timeout="sometimes")

@@ -16,6 +16,8 @@ from scenerep.scene.spaces import StateConfig
 
 DEVICES = ("auto", "cpu", "cuda")
 """Valid `TrainConfig.device` (and `--device`) values."""
+TIMEOUTS = ("truncate", "terminal")
+"""Valid `TrainConfig.timeout` (and `--timeout`) values."""
 SB3_AGENT = "sb3-sac-mst"
 """`TrainConfig.agent` of a run of Stable-Baselines3's SAC with the MST (`scenerep.sb3.train_sb3`,
 optional). `agent` has no CHOICES (the registry checks names), so it passes here; it is no agent
@@ -50,6 +52,13 @@ class TrainConfig(DictConfig):
     """`torch.compile` the encoders of a SAC-family learner for this run (static shapes;
     a few minutes of compilation at the start, cached on disk for the next run; the
     numbers are the same to float rounding). Evaluation and policy files stay eager."""
+    timeout: str = "truncate"
+    """How training stores an episode that reaches its time limit: `truncate` (a time limit
+    outside the MDP: the learner bootstraps from the last state) or `terminal` (an end with
+    value 0, as the authors' training did: SMARTS sets `done` at `max_episode_steps`, and
+    tf2rl's time-limit check never applies to HiWayEnv). With `terminal`, waiting to the limit
+    is worth 0 and no entropy bonus beyond it (docs/experiments/double-merge.md). A simulator
+    error stays a truncation either way; evaluation is unchanged."""
     log_every: int = 200
     """Agent steps between progress.csv rows."""
     checkpoint_every: int = 10
@@ -67,7 +76,7 @@ class TrainConfig(DictConfig):
     }
     """Valid range of each number field (checked on construction, and by the CLI's options)."""
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"scenario": tuple(SCENARIOS), "backend": BACKENDS,
-                                                      "device": DEVICES}
+                                                      "device": DEVICES, "timeout": TIMEOUTS}
 
     def __post_init__(self) -> None:
         self.check_fields()

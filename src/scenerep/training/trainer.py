@@ -44,7 +44,7 @@ from scenerep.agents.common import NonFiniteLossError
 from scenerep.agents.rule_based import RuleBasedDriver, map_driver
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.files import git_commit
-from scenerep.scene.outcome import outcome_rates
+from scenerep.scene.outcome import Outcome, outcome_rates
 from scenerep.training.checkpoint import load_checkpoint
 from scenerep.training.config import TrainConfig
 from scenerep.training.env_process import EnvProcess
@@ -234,6 +234,8 @@ class Trainer:
                         next_obs, r, term, trunc, info = self.env.step(action)
                         if update_now:
                             losses = self._update(c.step)
+                    if cfg.timeout == "terminal" and info.get("outcome") == Outcome.TIMEOUT.value:
+                        term, trunc = True, False  # the authors' time limit: an end worth 0
                     stored = self._guard(c.step, self.learner.store, obs, action, r, next_obs, term, trunc)
                     if stored:
                         losses = stored
