@@ -218,6 +218,32 @@ def test_broken_files_are_skipped_with_a_reason_and_not_counted(tmp_path):
     assert "## Skipped" in md and "not valid JSON" in md
 
 
+def test_a_run_without_a_best_window_has_its_last_policy_as_its_best_checkpoint(tmp_path):
+    """A request for `best` of a run that never had a best window loads its last policy
+    (`run_folder.preference`): that evaluation is the run's best checkpoint too, in Table III
+    (best) and not set aside as a second evaluation of its last one. A `last` evaluation in a
+    folder named best, of a run that had a best window, stays a last one."""
+    root = tmp_path / "runs"
+
+    def evaluated(run, folder, best_success):  # an evaluation that loaded the run's last policy
+        file = _evaluate(run, 0, which="last", folder=run / folder)
+        summary = json.loads(file.read_text())
+        summary["run"]["checkpoint"] = {"which": "last", "step": 1000, "best_success": best_success}
+        file.write_text(json.dumps(summary))
+
+    never = _run(root, "ppo", "double_merge", 0, success=0.0)
+    evaluated(never, "eval_test_best", -1.0)  # asked for best: there is none
+    evaluated(never, "eval_test_last", -1.0)
+    had = _run(root, "ppo", "left_turn", 0)
+    evaluated(had, "eval_test_best", 0.4)  # its best window exists: this is a last evaluation, misfiled
+    report = build_report([root], tmp_path / "report", reps=REPS)
+    best = {r["scenario"]: r for r in _rows(tmp_path / "report" / "table3_test_best.csv")}
+    last = {r["scenario"]: r for r in _rows(tmp_path / "report" / "table3_test_last.csv")}
+    assert set(best) == {"double_merge"} and best["double_merge"]["seeds"] == "1"
+    assert set(last) == {"double_merge", "left_turn"}
+    assert report.duplicates == 0
+
+
 def test_sweep_layout_duplicates_and_older_eval_json(tmp_path):
     root = tmp_path / "sweep"
     a = _run(root, "mst", "left_turn", 0, layout="trial", lr=3e-4)

@@ -63,7 +63,7 @@ def read_seed_result(path: Path) -> SeedResult:
     summary = json.loads(file.read_text())
     run = summary.get("run")
     if run is not None:
-        return SeedResult(file, summary, run.get("seed"), (run.get("checkpoint") or {}).get("which"),
+        return SeedResult(file, summary, run.get("seed"), recorded_checkpoint(run, file, summary["split"]),
                           _with_defaults(dict(run.get("settings") or {})))
     settings = run_settings(file.parent.parent)  # RUN/eval_dir/eval.json, written before eval.json named its run
     return SeedResult(file, summary, settings.get("seed") if settings else None, None, _with_defaults(settings))
@@ -147,6 +147,18 @@ def folder_checkpoint(file: Path, split: str) -> str | None:
     return m["checkpoint"] if m and m["split"] == split else None
 
 
+def recorded_checkpoint(block: dict, file: Path, split: str) -> str | None:
+    """The checkpoint an evaluation stands for, from eval.json's `run` block: the one it
+    loaded, except that a request for `best` of a run that never had a best window is
+    answered by its last policy (`run_folder.preference`), and that evaluation, in an
+    eval_<split>_best folder, is the run's best checkpoint as well as its last."""
+    loaded = block.get("checkpoint") or {}
+    which = loaded.get("which") or folder_checkpoint(file, split)
+    if which == "last" and float(loaded.get("best_success", 0.0)) < 0 and folder_checkpoint(file, split) == "best":
+        return "best"
+    return which
+
+
 def settings_with_defaults(settings: dict[str, object]) -> dict[str, object]:
     """A run's flat settings with the options its config predates at today's defaults
     (as `read_seed_result` fills them), so older and newer runs compare key by key."""
@@ -160,7 +172,7 @@ def evaluation_result(file: Path, summary: dict, run: Path | None) -> SeedResult
     folder name gives. Without either it is a rule-based agent's (seed None, no settings)."""
     block = summary.get("run")
     if isinstance(block, dict):
-        checkpoint = (block.get("checkpoint") or {}).get("which") or folder_checkpoint(file, summary["split"])
+        checkpoint = recorded_checkpoint(block, Path(file), summary["split"])
         return SeedResult(Path(file), summary, block.get("seed"), checkpoint,
                           _with_defaults(dict(block.get("settings") or {})))
     if run is None:
