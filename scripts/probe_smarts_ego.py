@@ -4,6 +4,7 @@ thing about the ego's twin in SUMO changed (docs/experiments/smarts-traffic.md):
     .venv/bin/python scripts/probe_smarts_ego.py hidden left_turn 50
     .venv/bin/python scripts/probe_smarts_ego.py route roundabout_a 20
     .venv/bin/python scripts/probe_smarts_ego.py tau left_turn 20 --tau 1 --decel 4.5
+    .venv/bin/python scripts/probe_smarts_ego.py persistent roundabout_a 20
 
 SMARTS adds the ego to SUMO as an external vehicle (tau 4 s, decel 6 m/s^2) and places it
 every step with TraCI `moveToXY(keepRoute=2)`: at its exact position, on whichever lane is
@@ -23,6 +24,12 @@ nearest. The modes change, for this process only:
   traffic never sees the ego, as a leader or as a junction foe. (keepRoute 1, lane centres
   on the route, is no such thing: the twin stayed parked on another road's lane.)
   The probe counts the steps on which the twin was on a lane; in this mode they must be 0.
+- `persistent`: each driver type split into two, one that always ignores foes
+  (jmIgnoreFoeProb = jmIgnoreJunctionFoeProb = 1) with a share p of the type's flow and
+  one that never does (0) with 1 - p, p the type's own probability. SUMO draws those
+  probabilities anew every simulation step, so a driver with p = 0.5 notices a foe within a
+  few steps; the highway backend draws once per pair of vehicles. The scenarios are built
+  into a cache of this mode's own (`--cache`, default /tmp/scenerep-smarts-persistent).
 
 Prints one JSON line: the mode, the rates, and the steps with the twin on a SUMO lane.
 """
@@ -36,7 +43,37 @@ from smarts.core import sumo_traffic_simulation as sts
 
 from scenerep.evaluation import evaluate_rule_based
 
-MODES = ("smarts", "tau", "route", "hidden", "emergency")
+MODES = ("smarts", "tau", "route", "hidden", "emergency", "persistent")
+
+
+def patch_persistent_ignoring(cache: str) -> None:
+    """Build the scenarios with per-vehicle, persistent foe-ignoring (the `persistent` mode)."""
+    import dataclasses
+    import os
+
+    from smarts.sstudio.sstypes import JunctionModel
+
+    from scenerep.backends.smarts import scenarios
+
+    os.environ["SCENEREP_SMARTS_CACHE"] = cache  # another build than the backend's own cache
+    build = scenarios._sstudio_traffic
+
+    def split_types(net, definition, variant):
+        traffic = build(net, definition, variant)
+        flows = []
+        for flow in traffic.flows:
+            actors = {}
+            for actor, weight in flow.actors.items():
+                p = actor.junction_model["jmIgnoreFoeProb"]
+                for tag, prob, share in (("i", 1.0, p), ("a", 0.0, 1.0 - p)):
+                    if share > 0:
+                        jm = JunctionModel()  # a Mapping of SUMO's jm* attributes, not a dataclass
+                        jm._params = {**actor.junction_model, "jmIgnoreFoeProb": prob, "jmIgnoreJunctionFoeProb": prob}
+                        actors[dataclasses.replace(actor, name=f"{actor.name}{tag}", junction_model=jm)] = weight * share
+            flows.append(dataclasses.replace(flow, actors=actors))
+        return dataclasses.replace(traffic, flows=flows)
+
+    scenarios._sstudio_traffic = split_types
 
 
 def patch(mode: str, tau: float, decel: float, seen: dict[str, int], emergency_decel: float = 4.5) -> None:
@@ -82,7 +119,10 @@ def main() -> None:
     p.add_argument("--tau", type=float, default=1.0)
     p.add_argument("--decel", type=float, default=4.5)
     p.add_argument("--emergency-decel", type=float, default=4.5)
+    p.add_argument("--cache", default="/tmp/scenerep-smarts-persistent")
     args = p.parse_args()
+    if args.mode == "persistent":
+        patch_persistent_ignoring(args.cache)
     seen = {"steps": 0, "on_lane": 0}
     patch(args.mode, args.tau, args.decel, seen, args.emergency_decel)
     r = evaluate_rule_based("random", args.scenario, backend="smarts", split="test", episodes=args.episodes,
