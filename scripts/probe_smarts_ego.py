@@ -1,4 +1,4 @@
-"""How SUMO's traffic treats the SMARTS ego: the `random` driver on test episodes with one
+"""How SUMO's traffic treats the SMARTS ego: the `random` driver (or `--agent`) on test episodes with one
 thing about the ego's twin in SUMO changed (docs/experiments/smarts-traffic.md):
 
     .venv/bin/python scripts/probe_smarts_ego.py hidden left_turn 50
@@ -120,16 +120,17 @@ def main() -> None:
     p.add_argument("--decel", type=float, default=4.5)
     p.add_argument("--emergency-decel", type=float, default=4.5)
     p.add_argument("--cache", default="/tmp/scenerep-smarts-persistent")
+    p.add_argument("--agent", default="random", help="the rule-based driver (random, rdm, careful)")
     args = p.parse_args()
     if args.mode == "persistent":
         patch_persistent_ignoring(args.cache)
     seen = {"steps": 0, "on_lane": 0}
     patch(args.mode, args.tau, args.decel, seen, args.emergency_decel)
-    r = evaluate_rule_based("random", args.scenario, backend="smarts", split="test", episodes=args.episodes,
+    r = evaluate_rule_based(args.agent, args.scenario, backend="smarts", split="test", episodes=args.episodes,
                             progress=False)
     if args.mode == "hidden" and seen["on_lane"]:
         raise SystemExit(f"hidden: the ego's SUMO twin was on a lane on {seen['on_lane']} steps")
-    print(json.dumps(dict(mode=args.mode, scenario=args.scenario, episodes=args.episodes,
+    print(json.dumps(dict(mode=args.mode, agent=args.agent, scenario=args.scenario, episodes=args.episodes,
                           **{k: r[k] for k in ("success_rate", "collision_rate", "stagnation_rate",
                                                "off_route_rate", "sim_errors")},
                           twin_steps=seen["steps"], twin_on_lane=seen["on_lane"],
