@@ -29,7 +29,7 @@ nearest. The modes change, for this process only:
   one that never does (0) with 1 - p, p the type's own probability. SUMO draws those
   probabilities anew every simulation step, so a driver with p = 0.5 notices a foe within a
   few steps; the highway backend draws once per pair of vehicles. The scenarios are built
-  into a cache of this mode's own (`--cache`, default /tmp/scenerep-smarts-persistent).
+  into a cache of this mode's own (`--cache`, default scenerep-smarts-persistent in the temporary folder).
 
 Prints one JSON line: the mode, the rates, and the steps with the twin on a SUMO lane.
 """
@@ -38,6 +38,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import tempfile
 
 from smarts.core import sumo_traffic_simulation as sts
 
@@ -49,7 +51,6 @@ MODES = ("smarts", "tau", "route", "hidden", "emergency", "persistent")
 def patch_persistent_ignoring(cache: str) -> None:
     """Build the scenarios with per-vehicle, persistent foe-ignoring (the `persistent` mode)."""
     import dataclasses
-    import os
 
     from smarts.sstudio.sstypes import JunctionModel
 
@@ -119,7 +120,7 @@ def main() -> None:
     p.add_argument("--tau", type=float, default=1.0)
     p.add_argument("--decel", type=float, default=4.5)
     p.add_argument("--emergency-decel", type=float, default=4.5)
-    p.add_argument("--cache", default="/tmp/scenerep-smarts-persistent")
+    p.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "scenerep-smarts-persistent"))
     p.add_argument("--agent", default="random", help="the rule-based driver (random, rdm, careful)")
     args = p.parse_args()
     if args.mode == "persistent":
