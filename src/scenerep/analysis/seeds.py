@@ -152,9 +152,9 @@ def recorded_checkpoint(block: dict, file: Path, split: str) -> str | None:
     loaded, except that a request for `best` of a run that never had a best window is
     answered by its last policy (`run_folder.preference`), and that evaluation, in an
     eval_<split>_best folder, is the run's best checkpoint as well as its last."""
-    loaded = block.get("checkpoint") or {}
-    which = loaded.get("which") or folder_checkpoint(file, split)
-    if which == "last" and float(loaded.get("best_success", 0.0)) < 0 and folder_checkpoint(file, split) == "best":
+    loaded, folder = block.get("checkpoint") or {}, folder_checkpoint(file, split)
+    which = loaded.get("which") or folder
+    if which == "last" and folder == "best" and float(loaded.get("best_success", 0.0)) < 0:
         return "best"
     return which
 
