@@ -1020,6 +1020,7 @@ class _Report:
         for sweep in self.plans:
             for trial in sweep.trials:
                 if (trial.agent != c.key["agent"] or trial.scenario != c.key["scenario"]
+                        or str(trial.train.get("backend", "highway")) != c.key["backend"]
                         or "slt_horizon" not in trial.settings):
                     continue
                 want, traffic = _trial_settings(trial), _traffic_of(trial)
