@@ -5,6 +5,7 @@ thing about the ego's twin in SUMO changed (docs/experiments/smarts-traffic.md):
     .venv/bin/python scripts/probe_smarts_ego.py route roundabout_a 20
     .venv/bin/python scripts/probe_smarts_ego.py tau left_turn 20 --tau 1 --decel 4.5
     .venv/bin/python scripts/probe_smarts_ego.py persistent roundabout_a 20
+    .venv/bin/python scripts/probe_smarts_ego.py ignore-ego roundabout_a 20 [--share 1]
 
 SMARTS adds the ego to SUMO as an external vehicle (tau 4 s, decel 6 m/s^2) and places it
 every step with TraCI `moveToXY(keepRoute=2)`: at its exact position, on whichever lane is
@@ -30,6 +31,11 @@ nearest. The modes change, for this process only:
   probabilities anew every simulation step, so a driver with p = 0.5 notices a foe within a
   few steps; the highway backend draws once per pair of vehicles. The scenarios are built
   into a cache of this mode's own (`--cache`, default scenerep-smarts-persistent in the temporary folder).
+- `ignore-ego`: the traffic as built, plus a persistent draw per pair of (traffic car, ego),
+  as the highway backend draws per pair: when a car departs, with its type's
+  jmIgnoreFoeProb p (or `--share` for every car) it ignores the ego at junctions for the
+  rest of its trip (TraCI parameter `junctionModel.ignoreIDs` = the ego's id). Foes other
+  than the ego keep SUMO's per-step draw, as built.
 
 Prints one JSON line: the mode, the rates, and the steps with the twin on a SUMO lane.
 """
@@ -39,13 +45,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import tempfile
 
 from smarts.core import sumo_traffic_simulation as sts
 
 from scenerep.evaluation import evaluate_rule_based
 
-MODES = ("smarts", "tau", "route", "hidden", "emergency", "persistent")
+MODES = ("smarts", "tau", "route", "hidden", "emergency", "persistent", "ignore-ego")
 
 
 def patch_persistent_ignoring(cache: str) -> None:
@@ -77,9 +84,35 @@ def patch_persistent_ignoring(cache: str) -> None:
     scenarios._sstudio_traffic = split_types
 
 
-def patch(mode: str, tau: float, decel: float, seen: dict[str, int], emergency_decel: float = 4.5) -> None:
+def mark_ignoring(conn, ego_id: str, rng: random.Random, share: float | None, seen: dict[str, int],
+                  first: bool) -> None:
+    """`ignore-ego`: each car that departed since the last step ignores the ego for good with
+    its type's jmIgnoreFoeProb (or `share`); on the ego's first step, every car already there."""
+    ids = conn.vehicle.getIDList() if first else conn.simulation.getDepartedIDList()
+    for vid in ids:
+        if vid == ego_id or vid in seen_ids:
+            continue
+        seen_ids.add(vid)
+        if share is None:
+            p = float(conn.vehicletype.getParameter(conn.vehicle.getTypeID(vid), "junctionModel.jmIgnoreFoeProb")
+                      or 0.0)
+        else:
+            p = share
+        seen["cars_drawn"] = seen.get("cars_drawn", 0) + 1
+        if rng.random() < p:
+            conn.vehicle.setParameter(vid, "junctionModel.ignoreIDs", ego_id)
+            seen["cars_ignoring"] = seen.get("cars_ignoring", 0) + 1
+
+
+seen_ids: set[str] = set()
+
+
+def patch(mode: str, tau: float, decel: float, seen: dict[str, int], emergency_decel: float = 4.5,
+          share: float | None = None, seed: int = 0) -> None:
     """Change SMARTS' SUMO provider's handling of external vehicles (the ego) for `mode`."""
     create, move = sts.SumoTrafficSimulation._create_vehicle, sts.SumoTrafficSimulation._move_vehicle
+    rng = random.Random(seed)
+    egos_started: set[str] = set()
 
     def create_patched(self, vehicle_id, dimensions, role):
         create(self, vehicle_id, dimensions, role)
@@ -98,7 +131,13 @@ def patch(mode: str, tau: float, decel: float, seen: dict[str, int], emergency_d
         on_lane = bool(conn.vehicle.getLaneID(vehicle_id))
         seen["steps"] += 1
         seen["on_lane"] += on_lane
-        if mode in ("smarts", "tau", "emergency"):
+        if mode == "ignore-ego":
+            first = vehicle_id not in egos_started
+            if first:
+                egos_started.add(vehicle_id)
+                seen_ids.clear()
+            mark_ignoring(conn, vehicle_id, rng, share, seen, first)
+        if mode in ("smarts", "tau", "emergency", "ignore-ego"):
             return move(self, vehicle_id, position, heading, speed)
         # route: SMARTS' placement until the twin is on a lane, then onto its route's lanes only
         # hidden: restricted to its route from the first placement on, SUMO never puts it on a lane
@@ -121,12 +160,14 @@ def main() -> None:
     p.add_argument("--decel", type=float, default=4.5)
     p.add_argument("--emergency-decel", type=float, default=4.5)
     p.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "scenerep-smarts-persistent"))
+    p.add_argument("--share", type=float, default=None,
+                   help="ignore-ego: every car's chance to ignore the ego (default: its type's jmIgnoreFoeProb)")
     p.add_argument("--agent", default="random", help="the rule-based driver (random, rdm, careful)")
     args = p.parse_args()
     if args.mode == "persistent":
         patch_persistent_ignoring(args.cache)
     seen = {"steps": 0, "on_lane": 0}
-    patch(args.mode, args.tau, args.decel, seen, args.emergency_decel)
+    patch(args.mode, args.tau, args.decel, seen, args.emergency_decel, args.share)
     r = evaluate_rule_based(args.agent, args.scenario, backend="smarts", split="test", episodes=args.episodes,
                             progress=False)
     if args.mode == "hidden" and seen["on_lane"]:
@@ -135,7 +176,8 @@ def main() -> None:
                           **{k: r[k] for k in ("success_rate", "collision_rate", "stagnation_rate",
                                                "off_route_rate", "sim_errors")},
                           twin_steps=seen["steps"], twin_on_lane=seen["on_lane"],
-                          traffic_types_set=seen.get("types_set", 0))))
+                          traffic_types_set=seen.get("types_set", 0),
+                          cars_drawn=seen.get("cars_drawn", 0), cars_ignoring=seen.get("cars_ignoring", 0))))
 
 
 if __name__ == "__main__":

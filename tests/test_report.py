@@ -570,3 +570,28 @@ def test_a_run_off_its_presets_own_defaults_says_so_even_alone(tmp_path):
     build_report([root], tmp_path / "report", reps=REPS)
     methods = {r["method"] for r in _rows(tmp_path / "report" / "table3_test_best.csv")}
     assert methods == {"drq (batch_size 32, cnn_channels 16/32/32/64)", "scenerep-authors (slt_horizon 3)", "mst"}
+
+
+def test_the_readme_table_has_one_row_per_agent_with_its_settings_noted(tmp_path):
+    """The README's Table III: per agent and scenario the method with the most seeds, its
+    settings in a note; the mean over the five scenarios only where an agent has all five,
+    the paper's beside it. The full Table III keeps a row per method."""
+    from scenerep.analysis.report import readme_block
+
+    root = tmp_path / "runs"
+    for seed in (0, 1):
+        _evaluate(_run(root, "mst", "left_turn", seed, augment=False), 40)
+    _evaluate(_run(root, "mst", "left_turn", 0), 10)  # one seed at the defaults: not the representative
+    for i, sc in enumerate(("left_turn", "double_merge", "roundabout_a", "roundabout_b", "roundabout_c")):
+        _evaluate(None, 5 * i, agent="rdm", scenario=sc, folder=root / "rdm" / sc)
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+    md = summary.path.read_text()
+    block = readme_block(md, "results/report")
+    rows = {line.split(" | ")[0]: line for line in block.splitlines() if line.startswith("| `")}
+    assert set(rows) == {"| `rdm`", "| `mst`"}  # one row per agent
+    assert "**80 ± 0** / 20 ± 0 / 0 ± 0 <sup>1</sup><br>2 seeds†" in rows["| `mst`"]
+    assert "Settings: <sup>1</sup> `mst (augment False)`." in block
+    assert rows["| `mst`"].endswith("| – |")  # not on all five scenarios: no mean
+    assert rows["| `rdm`"].endswith("| **20.0**<br>paper 14.4 |")  # (0 + 10 + 20 + 30 + 40) / 5; paper 2, 0, 68, 2, 0
+    full = md.split("## Table III: test results (best checkpoint)")[1].split("\n## ")[0]
+    assert "| `mst` | **20** / 80 / 0" in full and "| `mst (augment False)` | **80 ± 0**" in full

@@ -765,6 +765,19 @@ class _Report:
             return f"stopped at {span} of {k(planned)} steps"
         return f"{len(short)} of {cell.seeds} seeds stopped early ({span} of {k(planned)} steps)"
 
+    def result_text(self, c: Cell, agent: str, scenario: str, note: str = "") -> str:
+        """A Table III cell: **success** / collision / stagnation % (off-route where not 0),
+        then `note`, the seeds and intervals, how far short runs got, and the paper's numbers."""
+        _, pv = _paper_cell(self.paper, "test_results", agent, scenario)
+        paper = f"<br>paper {pv['success']} / {pv['collision']} / {pv['stagnation']}" if pv else ""
+        rt = c.rates
+        off = f" (off-route {_pct(c.off_route)})" if c.off_route and round(100 * c.off_route) else ""
+        stopped = self.stopped_text(c, *self.stopped(c))
+        return (f"**{_pm(*rt['success_rate'])}** / {_pm(*rt['collision_rate'])} / "
+                f"{_pm(*rt['stagnation_rate'])}{off}{note}<br>{_seeds_text(c)} · W {_interval(c.wilson)}"
+                + (f" · B {_interval(c.bootstrap)}" if c.bootstrap else "")
+                + (f"<br>{stopped}" if stopped else "") + paper)
+
     def csv(self, name: str, head: list[str], rows: list[list[object]]) -> str:
         path = self.out / name
         _write_csv(path, head, rows)
@@ -815,11 +828,7 @@ class _Report:
 
         def cell_text(backend: str, m: str, agent: str, s: str, c) -> str:
             pname, pv = _paper_cell(self.paper, "test_results", agent, s)
-            paper = f"<br>paper {pv['success']} / {pv['collision']} / {pv['stagnation']}" if pv else ""
-            rt = c.rates
-            off = f" (off-route {_pct(c.off_route)})" if c.off_route and round(100 * c.off_route) else ""
             short, planned = self.stopped(c)
-            stopped = self.stopped_text(c, short, planned)
             rows_csv.append([backend, m, agent, s, self.split, c.key["checkpoint"], c.seeds,
                              " ".join("-" if r.seed is None else str(r.seed) for r in c.results),
                              sum(_counted(r) for r in c.results), *_rate_columns(c),
@@ -829,10 +838,7 @@ class _Report:
                              *_paper_columns(pv, ("success", "collision", "stagnation")),
                              " ".join(self.show(r.path) for r in c.results), len(short),
                              min((run.steps for run in short), default=None), planned])
-            return (f"**{_pm(*rt['success_rate'])}** / {_pm(*rt['collision_rate'])} / "
-                    f"{_pm(*rt['stagnation_rate'])}{off}<br>{_seeds_text(c)} · W {_interval(c.wilson)}"
-                    + (f" · B {_interval(c.bootstrap)}" if c.bootstrap else "")
-                    + (f"<br>{stopped}" if stopped else "") + paper)
+            return self.result_text(c, agent, s)
 
         self.method_grids(checkpoint, cell_text)
         count = len(rows_csv)
@@ -875,6 +881,55 @@ class _Report:
             if key not in best or rank(c) > rank(best[key]):
                 best[key] = c
         return best
+
+    def table3_by_agent(self) -> None:
+        """Table III with one row per agent (the README's table): in each scenario the agent's
+        representative method, as the paper's order below compares them; a method off the
+        agent's plain defaults is named by a note under the table. The mean over the five
+        scenarios, where an agent has all five, with the paper's beside it."""
+        self.add(f"{BY_AGENT_TITLE} ({self.checkpoint} checkpoint)", "",
+                 "One row per agent. Each cell is the agent's method with the most seeds on that scenario "
+                 "(then the most test episodes), the one the paper's order of methods compares; a number names "
+                 "its settings below the table. Every method has its own row in the full Table III below. "
+                 "Per cell: **success** / collision / stagnation % (and off-route, where not 0: the rest), the "
+                 "seeds (†: fewer than the paper's 5), W (Wilson, pooled episodes) and B (bootstrap over seeds) "
+                 "95% intervals of success, how far its runs got where one stopped short, and the paper's "
+                 "success / collision / stagnation. "
+                 f"Mean: success over the {len(SCENARIO_ORDER)} scenarios where the agent has all of them, "
+                 "the paper's beside it.", "")
+        for backend in self.backends:
+            cells = self.representative(backend, self.checkpoint)
+            if not cells:
+                continue
+            scenarios = _scenario_order({s for _, s in cells})
+            agents = _method_order({a: a for a, _ in cells})
+            notes: dict[str, int] = {}
+            rows = []
+            for agent in agents:
+                row = [f"`{agent}`"]
+                for sc in scenarios:
+                    c = cells.get((agent, sc))
+                    if c is None:
+                        row.append("–")
+                        continue
+                    method = str(c.key["method"])
+                    note = f" <sup>{notes.setdefault(method, len(notes) + 1)}</sup>" if method != agent else ""
+                    row.append(self.result_text(c, agent, sc, note))
+                row.append(self._five_mean(agent, cells))
+                rows.append(row)
+            self.add(f"### {backend} backend", "", _md(["agent", *scenarios, "mean"], rows), "")
+            if notes:
+                self.add("Settings: " + "; ".join(f"<sup>{n}</sup> `{m}`" for m, n in notes.items()) + ".", "")
+
+    def _five_mean(self, agent: str, cells: dict[tuple[str, str], Cell]) -> str:
+        """Mean test success over the paper's five scenarios (and the paper's), or `–`."""
+        if not all((agent, sc) in cells for sc in SCENARIO_ORDER):
+            return "–"
+        ours = statistics.mean(cells[(agent, sc)].rates["success_rate"][0] for sc in SCENARIO_ORDER)
+        papers = [_paper_cell(self.paper, "test_results", agent, sc)[1] for sc in SCENARIO_ORDER]
+        paper = (f"<br>paper {statistics.mean(float(pv['success']) for pv in papers):.1f}"
+                 if all(papers) else "")
+        return f"**{100 * ours:.1f}**{paper}"
 
     def ordering(self) -> None:
         """Where the paper's order of methods holds on our scenarios: every pair of agents
@@ -1451,6 +1506,7 @@ class _Report:
                 if old.is_file():
                     old.unlink()
         self.header()
+        self.table3_by_agent()
         cells = self.table3(self.checkpoint)
         self.ordering()
         self.table3(self.other)
@@ -1488,6 +1544,7 @@ def build_report(dirs: list[Path], out: Path, split: str = "test", checkpoint: s
 
 
 ORDERING_TITLE = "## The paper's order of methods"
+BY_AGENT_TITLE = "## Table III by agent"
 README_BEGIN = "<!-- scenerep report: Table III (best checkpoint); generated, do not edit -->"
 README_END = "<!-- end of scenerep report -->"
 
@@ -1502,10 +1559,10 @@ def _section(report_md: str, title: str) -> str | None:
 
 
 def readme_block(report_md: str, report_dir: str, plans: list[str] | None = None) -> str:
-    """The report's first Table III (the best checkpoint's, every backend), for the README,
-    with the command that made it (`plans`: its `--plan` specs) and a link to the whole
-    report (where the plan's missing cells are listed)."""
-    table = _section(report_md, "## Table III")
+    """The report's Table III by agent (else its first Table III: the best checkpoint's, every
+    backend), for the README, with the command that made it (`plans`: its `--plan` specs) and
+    a link to the whole report (every method's row, the plan's missing cells)."""
+    table = _section(report_md, BY_AGENT_TITLE) or _section(report_md, "## Table III")
     if table is None:
         raise ValueError("the report has no Table III")
     body = table.replace("### ", "#### ")  # under a README ###
@@ -1519,7 +1576,8 @@ def readme_block(report_md: str, report_dir: str, plans: list[str] | None = None
     command = f"scenerep report results --out {report_dir}" + "".join(f" --plan {p}" for p in plans or [])
     missing = ", the cells of the plan still missing" if plans else ""
     return "\n".join([README_BEGIN, "", f"Generated by `{command} --readme README.md` "
-                      f"(the whole report, Tables III-V, curves, the runs behind each cell{missing}: "
+                      "(the whole report, Table III with a row per method, Tables IV-V, curves, the runs behind "
+                      f"each cell{missing}: "
                       f"[{report_dir}/report.md]({report_dir}/report.md)).", "", body, "", README_END])
 
 
