@@ -84,15 +84,19 @@ def patch_persistent_ignoring(cache: str) -> None:
     scenarios._sstudio_traffic = split_types
 
 
-def mark_ignoring(conn, ego_id: str, rng: random.Random, share: float | None, seen: dict[str, int],
-                  first: bool) -> None:
-    """`ignore-ego`: each car that departed since the last step ignores the ego for good with
-    its type's jmIgnoreFoeProb (or `share`); on the ego's first step, every car already there."""
-    ids = conn.vehicle.getIDList() if first else conn.simulation.getDepartedIDList()
-    for vid in ids:
-        if vid == ego_id or vid in seen_ids:
+def mark_ignoring(conn, ego_id: str, rng: random.Random, share: float | None, seen: dict[str, int]) -> None:
+    """`ignore-ego`: every car not yet drawn in this SUMO run ignores the ego for good with its
+    type's jmIgnoreFoeProb (or `share`). A run is told apart by SUMO's clock going back (a
+    new episode reuses car ids where it reuses a route file)."""
+    now = conn.simulation.getTime()
+    if now < drawn.get("clock", -1.0):
+        drawn["cars"] = set()
+    drawn["clock"] = now
+    cars = drawn.setdefault("cars", set())
+    for vid in conn.vehicle.getIDList():
+        if vid == ego_id or vid in cars:
             continue
-        seen_ids.add(vid)
+        cars.add(vid)
         if share is None:
             p = float(conn.vehicletype.getParameter(conn.vehicle.getTypeID(vid), "junctionModel.jmIgnoreFoeProb")
                       or 0.0)
@@ -104,7 +108,8 @@ def mark_ignoring(conn, ego_id: str, rng: random.Random, share: float | None, se
             seen["cars_ignoring"] = seen.get("cars_ignoring", 0) + 1
 
 
-seen_ids: set[str] = set()
+#: `ignore-ego`'s state: the cars drawn in the current SUMO run, and its clock
+drawn: dict = {}
 
 
 def patch(mode: str, tau: float, decel: float, seen: dict[str, int], emergency_decel: float = 4.5,
@@ -112,7 +117,6 @@ def patch(mode: str, tau: float, decel: float, seen: dict[str, int], emergency_d
     """Change SMARTS' SUMO provider's handling of external vehicles (the ego) for `mode`."""
     create, move = sts.SumoTrafficSimulation._create_vehicle, sts.SumoTrafficSimulation._move_vehicle
     rng = random.Random(seed)
-    egos_started: set[str] = set()
 
     def create_patched(self, vehicle_id, dimensions, role):
         create(self, vehicle_id, dimensions, role)
@@ -132,11 +136,7 @@ def patch(mode: str, tau: float, decel: float, seen: dict[str, int], emergency_d
         seen["steps"] += 1
         seen["on_lane"] += on_lane
         if mode == "ignore-ego":
-            first = vehicle_id not in egos_started
-            if first:
-                egos_started.add(vehicle_id)
-                seen_ids.clear()
-            mark_ignoring(conn, vehicle_id, rng, share, seen, first)
+            mark_ignoring(conn, vehicle_id, rng, share, seen)
         if mode in ("smarts", "tau", "emergency", "ignore-ego"):
             return move(self, vehicle_id, position, heading, speed)
         # route: SMARTS' placement until the twin is on a lane, then onto its route's lanes only

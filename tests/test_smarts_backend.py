@@ -303,3 +303,79 @@ def test_traffic_ignores_junction_foes_with_its_foe_probability():
     probs = [float(v.get("jmIgnoreJunctionFoeProb")) for v in vtypes]
     assert probs == [float(v.get("jmIgnoreFoeProb")) for v in vtypes]
     assert 0.0 <= min(probs) < max(probs) <= 1.0
+
+
+def test_pair_ego_ignoring_marks_each_car_once_with_its_types_probability(tmp_path):
+    """`ego_ignoring="pair"`: a car ignores the ego (SUMO's junctionModel.ignoreIDs = the
+    ego's id) with its type's jmIgnoreFoeProb, drawn once per car and the same on every
+    build; `step` keeps the build key of the scenarios built before the option existed."""
+    import xml.etree.ElementTree as ET
+
+    from scenerep.backends.smarts import scenarios
+
+    cars = "".join(f'<vehicle id="{t}-{i}" type="{t}" depart="{i}"><route edges="a b"/></vehicle>'
+                   for t in ("never", "half", "always") for i in range(400))
+    xml = ('<routes><vType id="never" jmIgnoreFoeProb="0.0"/><vType id="half" jmIgnoreFoeProb="0.5"/>'
+           f'<vType id="always" jmIgnoreFoeProb="1.0"/>{cars}</routes>')
+    files = [tmp_path / "a.rou.xml", tmp_path / "b.rou.xml"]
+    for f in files:
+        f.write_text(xml)
+        assert scenarios.mark_ego_ignoring(f, seed=20_000)[0] == 1200
+    assert files[0].read_text() == files[1].read_text()  # seeded by the variant and the car's id
+
+    def ignoring(vehicle) -> bool:
+        params = [(p.get("key"), p.get("value")) for p in vehicle.iter("param")]
+        assert len(params) <= 1
+        return params == [("junctionModel.ignoreIDs", "ego")]  # the ego's id in SUMO
+
+    marked: dict[str, list[bool]] = {}
+    for v in ET.parse(files[0]).getroot().iter("vehicle"):
+        marked.setdefault(v.get("type"), []).append(ignoring(v))
+        assert v.find("route") is not None  # the car's own route stays
+    assert not any(marked["never"]) and all(marked["always"])
+    assert 0.4 < np.mean(marked["half"]) < 0.6
+
+    spec = get_scenario("left_turn")
+    assert scenarios.build_key(spec, 1.0) == scenarios.build_key(spec, 1.0, "step")
+    assert scenarios.build_key(spec, 1.0, "pair") != scenarios.build_key(spec, 1.0)
+    with pytest.raises(ValueError, match="unknown ego_ignoring 'once'; valid: step, pair"):
+        scenarios.build_key(spec, 1.0, "once")
+
+
+def test_only_the_smarts_backend_has_ego_ignoring():
+    from scenerep.backends import make_backend
+
+    with pytest.raises(ValueError, match="ego_ignoring"):
+        make_backend("highway", get_scenario("left_turn"), "test", ego_ignoring="pair")
+
+
+def test_the_cli_gives_ego_ignoring_to_the_backend_only_when_set():
+    import argparse
+
+    from scenerep.cli.options import add_traffic_arguments, backend_kwargs_from_args
+
+    parser = argparse.ArgumentParser()
+    add_traffic_arguments(parser)
+    assert backend_kwargs_from_args(parser.parse_args(["--ego-ignoring", "pair"])) == {"ego_ignoring": "pair"}
+    assert backend_kwargs_from_args(parser.parse_args([])) == {}  # the default's runs record nothing new
+
+
+def test_pair_ego_ignoring_reaches_sumo_for_the_egos_twin(tmp_path):
+    """In SUMO the ego's twin has the id the built parameter names, and the cars drawn to
+    ignore it carry that parameter (SUMO gives the twin a type of its own, so the build
+    names its id, not its type)."""
+    from scenerep.backends.smarts import EGO
+
+    b = SmartsBackend(get_scenario("left_turn"), "test", ego_ignoring="pair", cache_dir=str(tmp_path / "cache"))
+    try:
+        b.reset(seed=1)
+        for _ in range(20):
+            b.act(5.0, 0)
+            b.step()
+        conn = b._env.smarts.traffic_sims[0]._traci_conn
+        cars = [v for v in conn.vehicle.getIDList() if v != EGO]
+        assert EGO in conn.vehicle.getIDList() and conn.vehicle.getTypeID(EGO) != "DEFAULT_VEHTYPE"
+        marks = [conn.vehicle.getParameter(v, "junctionModel.ignoreIDs") for v in cars]
+        assert set(marks) == {"", EGO}, marks  # some cars ignore the ego, some do not
+    finally:
+        b.close()

@@ -15,6 +15,7 @@ from functools import lru_cache
 from typing import Any
 
 from scenerep.backends.highway import JUNCTION_MODELS, arrival_model
+from scenerep.backends.smarts import EGO_IGNORING
 from scenerep.config import ONE_OR_MORE, POSITIVE, ZERO_OR_MORE, Range
 from scenerep.registry import CONFIG_CLASSES, LEARNED, PRESET_DEFAULTS, config_class, default_config
 from scenerep.scenarios.catalog import SCENARIOS, get_scenario, parse_drivers, with_drivers
@@ -107,12 +108,17 @@ def add_junctions_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def add_traffic_arguments(parser: argparse.ArgumentParser) -> None:
-    """`--junctions`, `--arrivals` and `--drivers`: the traffic settings beyond `--flow-scale`."""
+    """`--junctions`, `--arrivals`, `--ego-ignoring` and `--drivers`: the traffic settings beyond
+    `--flow-scale`."""
     add_junctions_argument(parser)
     parser.add_argument("--arrivals", default=None, metavar="poisson|platoons[:CYCLE:GREEN]",
                         help="highway traffic's arrivals: poisson or platoons from coordinated "
                              "upstream signals (the scenario's cycle, or CYCLE s with GREEN fraction green); "
                              "default: the scenario's own (poisson in all five)")
+    parser.add_argument("--ego-ignoring", choices=EGO_IGNORING, default=None,
+                        help="SMARTS traffic's ignoring of the ego at junctions: step (SUMO's draw every "
+                             "simulation step, the default) or pair (drawn once per car, as the highway "
+                             "backend draws per pair of vehicles)")
     parser.add_argument("--drivers", action="append", metavar="FIELD=LOW,HIGH", default=None,
                         help="replace a range of the split's driver distribution (repeatable), e.g. "
                              "ignore_foe_prob=0.8,1.0 or sigma=0.2: for calibration sweeps")
@@ -129,6 +135,8 @@ def backend_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "arrivals", None) is not None:
         arrival_model(args.arrivals)  # a clear error before any simulator starts
         kw["arrivals"] = args.arrivals
+    if getattr(args, "ego_ignoring", None) is not None:
+        kw["ego_ignoring"] = args.ego_ignoring
     if getattr(args, "drivers", None):
         kw["drivers"] = parse_drivers(args.drivers)
         scenario = get_scenario(getattr(args, "scenario", None) or "left_turn")

@@ -36,13 +36,12 @@ from pathlib import Path
 import numpy as np
 
 from scenerep.backends.base import SimError
-from scenerep.backends.smarts import networks, scenarios
+from scenerep.backends.smarts import EGO, networks, scenarios
 from scenerep.backends.smarts.runtime import kill_procs, make_process_factory, smarts_home
 from scenerep.scenarios.catalog import SIM_DT, ScenarioSpec
 from scenerep.scene.lane_graph import Lane, LaneGraph, polyline, wrap_to_pi
 from scenerep.scene.world import Mission, VehicleStates
 
-EGO = "ego"
 EGO_ENTRY_SPEED = (3.0, 6.0)  # m/s, as the highway backend
 CLEAR_RADIUS = 8.0  # m: traffic this close to the ego at entry is removed
 _LIVE: "weakref.WeakSet[SmartsBackend]" = weakref.WeakSet()
@@ -92,9 +91,11 @@ class SmartsBackend:
     dt = SIM_DT
 
     def __init__(self, scenario: ScenarioSpec, split: str, flow_scale: float = 1.0, log_dir: str | None = None,
-                 cache_dir: str | None = None, neighbourhood_radius: float | None = None):
+                 cache_dir: str | None = None, neighbourhood_radius: float | None = None,
+                 ego_ignoring: str = "step"):
         if split not in scenario.splits:
             raise ValueError(f"unknown split {split!r}")
+        self.ego_ignoring = scenarios.check_ego_ignoring(ego_ignoring)
         self.scenario = scenario
         self.split = split
         self.flow_scale = flow_scale
@@ -109,7 +110,8 @@ class SmartsBackend:
         self.log_dir = Path(log_dir)
         self.home = str(self.log_dir / "smarts_home")
         _quiet_smarts_logs()
-        self.root = scenarios.ensure_built(scenario, flow_scale, cache_dir, home=self.home)
+        self.root = scenarios.ensure_built(scenario, flow_scale, cache_dir, home=self.home,
+                                           ego_ignoring=ego_ignoring)
         with smarts_home(self.home):
             from smarts.core.agent_interface import AgentInterface, DoneCriteria, NeighborhoodVehicles
             from smarts.core.controllers import ActionSpaceType

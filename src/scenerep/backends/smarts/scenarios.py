@@ -33,6 +33,17 @@ ego through: random actions succeeded on 80% of the left turn's test episodes (2
 episodes). The highway backend's traffic ignores a foe with the same probability in both
 cases (`backends.highway.traffic`). With the junction-foe probability set to match, random
 actions succeed on 50% (`docs/experiments/smarts-traffic.md`).
+Ignoring the ego (`ego_ignoring`): SUMO draws jmIgnoreFoeProb anew at every simulation step,
+so a driver with probability 0.5 who overlooks the ego on one step notices it a few steps
+later; over a conflict hardly any driver ignores it throughout. The highway backend draws
+once per pair of vehicles, so a driver who ignores the ego keeps ignoring it. `pair` builds
+that draw into the route files: each traffic car, with its type's jmIgnoreFoeProb (a draw
+seeded by the variant and the car's id), carries the SUMO parameter
+`junctionModel.ignoreIDs` = the ego's id, and ignores the ego at junctions for its whole
+trip; foes other than the ego keep SUMO's per-step draw. (Not `ignoreTypes`: SUMO gives the
+ego's twin a type of its own, `DEFAULT_VEHTYPE@ego`, once SMARTS sets its size.) `step` (the default) leaves
+SUMO's own draw. `docs/experiments/smarts-traffic.md` measures both.
+
 Episode seed e of a split plays variant (e // 2) mod n of that split, with SUMO seeded from e.
 """
 
@@ -43,12 +54,13 @@ import json
 import os
 import shutil
 import tempfile
+import zlib
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from scenerep.backends.smarts import networks
+from scenerep.backends.smarts import EGO, EGO_IGNORING, networks
 from scenerep.scenarios.catalog import DriverDistribution, ScenarioSpec
 
 BUILD_VERSION = 2  # bump when the way a scenario is built changes (2: jmIgnoreJunctionFoeProb)
@@ -110,10 +122,19 @@ def _versions() -> dict:
     return {p: version(p) for p in ("smarts", "eclipse-sumo")}
 
 
-def build_key(spec: ScenarioSpec, flow_scale: float) -> str:
+def check_ego_ignoring(ego_ignoring: str) -> str:
+    if ego_ignoring not in EGO_IGNORING:
+        raise ValueError(f"unknown ego_ignoring {ego_ignoring!r}; valid: {', '.join(EGO_IGNORING)}")
+    return ego_ignoring
+
+
+def build_key(spec: ScenarioSpec, flow_scale: float, ego_ignoring: str = "step") -> str:
     net = networks.network(spec.name)
+    traffic = traffic_definition(spec, flow_scale)
+    if check_ego_ignoring(ego_ignoring) != "step":  # the default's builds keep their key
+        traffic["ego_ignoring"] = ego_ignoring
     blob = json.dumps(
-        dict(v=BUILD_VERSION, net=asdict(net), traffic=traffic_definition(spec, flow_scale), pkg=_versions()),
+        dict(v=BUILD_VERSION, net=asdict(net), traffic=traffic, pkg=_versions()),
         sort_keys=True, default=str,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -158,11 +179,32 @@ def _sstudio_traffic(net: networks.NetworkDef, definition: dict, variant: dict):
     return t.Traffic(flows=flows)
 
 
+def mark_ego_ignoring(route_file: Path, seed: int) -> tuple[int, int]:
+    """`ego_ignoring="pair"`: in a built route file, each car ignores the ego for its whole
+    trip with its type's jmIgnoreFoeProb (module doc). Returns (cars, cars ignoring the ego)."""
+    import xml.etree.ElementTree as ET
+
+    tree = ET.parse(route_file)
+    root = tree.getroot()
+    prob = {v.get("id"): float(v.get("jmIgnoreFoeProb", 0.0)) for v in root.iter("vType")}
+    cars = ignoring = 0
+    for vehicle in root.iter("vehicle"):
+        vid = vehicle.get("id", "")
+        cars += 1
+        u = np.random.default_rng([seed, zlib.crc32(vid.encode())]).random()
+        if u < prob.get(vehicle.get("type"), 0.0):
+            param = ET.Element("param", key="junctionModel.ignoreIDs", value=EGO)
+            vehicle.append(param)
+            ignoring += 1
+    tree.write(route_file, encoding="UTF-8", xml_declaration=True)
+    return cars, ignoring
+
+
 def ensure_built(spec: ScenarioSpec, flow_scale: float = 1.0, cache_dir: str | os.PathLike | None = None,
-                 home: str | None = None) -> Path:
+                 home: str | None = None, ego_ignoring: str = "step") -> Path:
     """The built scenario folder of `spec` (building it if absent)."""
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    key = build_key(spec, flow_scale)
+    key = build_key(spec, flow_scale, ego_ignoring)
     final = cache / f"{spec.name}-{key}"
     if (final / "build" / "done").exists():
         return final
@@ -189,6 +231,8 @@ def ensure_built(spec: ScenarioSpec, flow_scale: float = 1.0, cache_dir: str | o
             for name, variant in definition["variants"].items():
                 gen_traffic(scenario=str(tmp), traffic=_sstudio_traffic(net, definition, variant), name=name,
                             seed=variant["seed"], map_spec=map_spec)
+                if ego_ignoring == "pair":
+                    mark_ego_ignoring(tmp / "build" / "traffic" / f"{name}.rou.xml", variant["seed"])
             del t
         (tmp / "build" / "done").write_text(key + "\n")
         shutil.rmtree(tmp / "home", ignore_errors=True)
