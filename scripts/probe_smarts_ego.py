@@ -32,7 +32,7 @@ nearest. The modes change, for this process only:
   few steps; the highway backend draws once per pair of vehicles. The scenarios are built
   into a cache of this mode's own (`--cache`, default scenerep-smarts-persistent in the temporary folder).
 - `ignore-ego`: the traffic as built, plus a persistent draw per pair of (traffic car, ego),
-  as the highway backend draws per pair: when a car departs, with its type's
+  as the highway backend draws per pair: when a car first appears in a SUMO run, with its type's
   jmIgnoreFoeProb p (or `--share` for every car) it ignores the ego at junctions for the
   rest of its trip (TraCI parameter `junctionModel.ignoreIDs` = the ego's id). Foes other
   than the ego keep SUMO's per-step draw, as built.
