@@ -33,6 +33,7 @@ ego through: random actions succeeded on 80% of the left turn's test episodes (2
 episodes). The highway backend's traffic ignores a foe with the same probability in both
 cases (`backends.highway.traffic`). With the junction-foe probability set to match, random
 actions succeed on 50% (`docs/experiments/smarts-traffic.md`).
+
 Ignoring the ego (`ego_ignoring`): SUMO draws jmIgnoreFoeProb anew at every simulation step,
 so a driver with probability 0.5 who overlooks the ego on one step notices it a few steps
 later; over a conflict hardly any driver ignores it throughout. The highway backend draws
@@ -41,8 +42,8 @@ that draw into the route files: each traffic car, with its type's jmIgnoreFoePro
 seeded by the variant and the car's id), carries the SUMO parameter
 `junctionModel.ignoreIDs` = the ego's id, and ignores the ego at junctions for its whole
 trip; foes other than the ego keep SUMO's per-step draw. (Not `ignoreTypes`: SUMO gives the
-ego's twin a type of its own, `DEFAULT_VEHTYPE@ego`, once SMARTS sets its size.) `step` (the default) leaves
-SUMO's own draw. `docs/experiments/smarts-traffic.md` measures both.
+ego's twin a type of its own, `DEFAULT_VEHTYPE@ego`, once SMARTS sets its size.) `step`, the
+default, leaves SUMO's own draw. `docs/experiments/smarts-traffic.md` measures both.
 
 Episode seed e of a split plays variant (e // 2) mod n of that split, with SUMO seeded from e.
 """
