@@ -890,7 +890,7 @@ class _Report:
         self.add(f"{BY_AGENT_TITLE} ({self.checkpoint} checkpoint)", "",
                  "One row per agent. Each cell is the agent's method with the most seeds on that scenario "
                  "(then the most test episodes), the one the paper's order of methods compares; a number names "
-                 "its settings below the table. Every method has its own row in the full Table III below. "
+                 "its settings below the table. The full Table III of the report has a row per method. "
                  "Per cell: **success** / collision / stagnation % (and off-route, where not 0: the rest), the "
                  "seeds (†: fewer than the paper's 5), W (Wilson, pooled episodes) and B (bootstrap over seeds) "
                  "95% intervals of success, how far its runs got where one stopped short, and the paper's "
