@@ -114,7 +114,7 @@ def test_the_results_page_is_the_readme_block():
     page = _load("gen_results_page").results_markdown((ROOT / "README.md").read_text())
     readme = (ROOT / "README.md").read_text()
     assert readme.count(README_BEGIN) == 1 and readme.count(README_END) == 1
-    assert "| method | left_turn |" in page
+    assert "| agent | left_turn |" in page  # Table III by agent
     assert "](results/" not in page  # links outside the manual would fail mkdocs --strict
 
 
