@@ -95,6 +95,7 @@ nav:
       - Full runs on left_turn: experiments/left-turn.md
       - The SLT setting: experiments/slt.md
       - Full runs on roundabout_a: experiments/roundabout-a.md
+      - Full runs on roundabout_b: experiments/roundabout-b.md
       - Why double_merge is never solved: experiments/double-merge.md
       - Calibration (rule-based drivers): experiments/calibration.md
       - A longer SMARTS training run: experiments/smarts-training.md
