@@ -337,6 +337,25 @@ def test_an_interrupted_collection_resumes_to_the_same_dataset(tiny_run, tmp_pat
     assert not partial.exists()
 
 
+def test_the_last_checkpoint_can_drive_the_collector(tiny_run, tmp_path):
+    """`checkpoint='last'` loads the run's end (for a run whose best window tested worse);
+    the dataset's record says so, a partial collection from another checkpoint is refused
+    on resume, and an unknown checkpoint is an error naming the choices."""
+    out = tmp_path / "d.npz"
+    ds = collect_dataset(tiny_run, 5, out=out, max_attempts=1, device="cpu", progress=False,
+                         checkpoint="last")
+    assert ds.meta["source_checkpoint"]["which"] == "last" and ds.meta["source_checkpoint"]["step"] == 60
+    # The same data, as if cut short while the best checkpoint drove.
+    meta = {**ds.meta, "source_checkpoint": {**ds.meta["source_checkpoint"], "which": "best"}}
+    space = observation_space(StateConfig(**ds.meta["state"]))
+    EpisodeDataset.from_episodes(list(ds.episodes()), meta, space).save(tmp_path / "d.npz.partial.npz")
+    with pytest.raises(ValueError, match=r"\(best checkpoint\).*not .*\(last checkpoint\)"):
+        collect_dataset(tiny_run, 5, out=out, max_attempts=2, device="cpu", progress=False, resume=True,
+                        checkpoint="last")
+    with pytest.raises(ValueError, match="expected one of best, last"):
+        collect_dataset(tiny_run, 5, out=None, max_attempts=1, device="cpu", progress=False, checkpoint="first")
+
+
 def test_collector_stores_the_states_that_occurred(tiny_run, tmp_path):
     """A scripted policy (full speed, change left: passes the slow car) logs the observation
     it is shown at each step; the dataset must hold exactly those, all distinct."""

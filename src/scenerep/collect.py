@@ -29,6 +29,7 @@ from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.files import git_commit
 from scenerep.runs import load_agent, run_env_kwargs
 from scenerep.scene.spaces import OBS_KEYS, observation_space
+from scenerep.training.run_folder import CHECKPOINTS
 
 #: Episode index offset of the collector (disjoint from training's s * 1_000_000 + i).
 COLLECT_EPISODE_OFFSET = 1_000_000_000
@@ -74,6 +75,7 @@ def collect_dataset(
     max_attempts: int | None = None,
     scenario: str | None = None,
     split: str = "train",
+    checkpoint: str = "best",
     device: str = "auto",
     progress: bool = True,
     policy_fn: Callable[[dict[str, np.ndarray]], np.ndarray] | None = None,
@@ -82,7 +84,8 @@ def collect_dataset(
 ) -> EpisodeDataset:
     """Successful episodes of a trained run's stochastic policy, saved to `out` (unless None).
 
-    Loads `load_agent(run, 'best', device)` (its `last` checkpoint if it has no best yet)
+    Loads `load_agent(run, checkpoint, device)` (`best`: its `last` checkpoint if it has
+    no best yet; `last`: for a run whose best training window tested worse than its end)
     and drives `agent.act(obs, deterministic=False)` (or `policy_fn(obs)`, for tests) on
     the run's scenario (or `scenario`) and `split`, with the run's frame_skip, state sizes
     and backend settings, over episodes COLLECT_EPISODE_OFFSET + i, i = 0, 1, .... Stops
@@ -95,7 +98,9 @@ def collect_dataset(
     the episodes an uninterrupted one would.
     """
     run = Path(run)
-    agent, config = load_agent(run, "best", device)
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"checkpoint {checkpoint!r}: expected one of {', '.join(CHECKPOINTS)}")
+    agent, config = load_agent(run, checkpoint, device)
     env_cfg = config["env"]
     scenario = scenario or env_cfg["scenario"]
     max_attempts = 20 * episodes_wanted if max_attempts is None else max_attempts
@@ -115,10 +120,14 @@ def collect_dataset(
             raise ValueError(f"{partial} holds an unfinished collection: pass --resume to continue it, "
                              f"or delete it to start again")
         done = EpisodeDataset.load(partial)
-        if done.meta.get("source_run") != str(run.resolve()) or done.meta.get("scenario") != scenario:
+        was = done.meta.get("source_checkpoint") or {}
+        now = config.get("checkpoint") or {}
+        if (done.meta.get("source_run") != str(run.resolve()) or done.meta.get("scenario") != scenario
+                or was.get("which") != now.get("which")):
             env.close()
-            raise ValueError(f"{partial} was collected from {done.meta.get('source_run')} on "
-                             f"{done.meta.get('scenario')}, not {run.resolve()} on {scenario}")
+            raise ValueError(f"{partial} was collected from {done.meta.get('source_run')} "
+                             f"({was.get('which')} checkpoint) on {done.meta.get('scenario')}, not "
+                             f"{run.resolve()} ({now.get('which')} checkpoint) on {scenario}")
         kept = list(done.episodes())
         outcomes = dict(done.meta["outcomes"])
         attempts = int(done.meta["episodes_attempted"])

@@ -31,6 +31,7 @@ from scenerep.registry import LEARNED, check_agent, make_trainer
 from scenerep.scenarios.catalog import SCENARIOS, SPLITS, get_scenario
 from scenerep.training.checkpoint import CheckpointError
 from scenerep.training.config import DEVICES, TrainConfig
+from scenerep.training.run_folder import CHECKPOINTS
 
 
 class Parser(argparse.ArgumentParser):
@@ -163,7 +164,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from scenerep.collect import collect_dataset
 
     ds = collect_dataset(Path(args.run), args.episodes, out=Path(args.out), max_attempts=args.max_attempts,
-                         split=args.split, device=args.device, resume=args.resume)
+                         split=args.split, checkpoint=args.checkpoint, device=args.device, resume=args.resume)
     print(f"kept {len(ds)} successful episodes ({ds.num_steps} steps) in {args.out}; "
           f"attempted {ds.meta.get('episodes_attempted')}")
     return 0
@@ -340,7 +341,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_render_state)
 
     c = sub.add_parser("collect", help="record successful episodes of a trained run (Decision Transformer data)")
-    c.add_argument("--run", required=True, help="a training run folder (its best checkpoint drives)")
+    c.add_argument("--run", required=True, help="a training run folder (its --checkpoint drives)")
+    c.add_argument("--checkpoint", default="best", choices=CHECKPOINTS,
+                   help="which of the run's checkpoints drives (default best; last where the run's best "
+                        "training window tested worse than its end)")
     c.add_argument("--episodes", type=positive_int, default=500, help="successful episodes to keep")
     c.add_argument("--max-attempts", type=positive_int, default=None,
                    help="give up after this many episodes (default 20x)")

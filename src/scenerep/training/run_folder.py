@@ -154,6 +154,10 @@ def write_policy_file(out: Path, which: str, policy_state: dict, config: dict, c
                     include_rng=False)
 
 
+#: The checkpoints a run folder keeps: the best training window's and the end's.
+CHECKPOINTS = ("best", "last")
+
+
 def preference(which: str) -> tuple[str, ...]:
     """The policies that answer a request for `which`, in order: a run without a best
     window yet gives its last one."""
