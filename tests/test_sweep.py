@@ -15,7 +15,16 @@ from pathlib import Path
 
 import pytest
 
-from scenerep.sweep import done_records, estimate_hours, load_sweep, plan, select, trial_dir
+from scenerep.sweep import (
+    done_records,
+    estimate_hours,
+    export_name,
+    export_trials,
+    load_sweep,
+    plan,
+    select,
+    trial_dir,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
@@ -194,6 +203,20 @@ def test_killed_sweep_resumes_unfinished_trials_and_skips_finished(tmp_path):
     assert steps == list(range(50, 301, 50))  # every row once: nothing repeated or lost
     assert (cut / "eval_test_best" / "eval.json").exists() and (cut / "eval_test_last" / "eval.json").exists()
 
+    # The finished sweep's small files, exported as results/ holds them, load as a run.
+    from scenerep.runs import load_agent
+
+    results = tmp_path / "results"
+    rows = export_trials(sweep, out, sweep.trials, results)
+    assert [status for *_, status in rows] == ["exported", "exported"]
+    for trial, (_, folder, _) in zip(sweep.trials, rows):
+        assert folder == results / trial.scenario / export_name(sweep, trial)
+        files = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+        assert files == ["config.json", "eval_test_best/episodes.csv", "eval_test_best/eval.json",
+                         "eval_test_last/episodes.csv", "eval_test_last/eval.json", "policy.pt", "progress.csv"]
+        agent, config = load_agent(folder, "last", device="cpu")
+        assert config["checkpoint"]["which"] == "last" and config["checkpoint"]["step"] == 300
+
 
 def test_a_scenario_table_overrides_train_for_that_scenario_only(tmp_path):
     spec = tmp_path / "s.toml"
@@ -204,3 +227,38 @@ def test_a_scenario_table_overrides_train_for_that_scenario_only(tmp_path):
     assert trials["left_turn"]["steps"] == 500 and trials["left_turn"]["backend_kwargs"] == {"junctions": "straight"}
     assert trials["overtake"]["steps"] == 300 and "backend_kwargs" not in trials["overtake"]
     assert trials["left_turn"]["frame_skip"] == trials["overtake"]["frame_skip"] == 3
+
+
+def _finished_trial(root: Path, trial, text: str) -> None:
+    d = trial_dir(root, trial)
+    (d / "run" / "checkpoints" / "last").mkdir(parents=True)
+    (d / "eval_test_best" / "trajectories").mkdir(parents=True)
+    for name in ("config.json", "progress.csv", "policy.pt", "checkpoints/last/agent.pt"):
+        (d / "run" / name).write_text(f"{text} {name}")
+    for name in ("eval.json", "episodes.csv", "trajectories/0.npz"):
+        (d / "eval_test_best" / name).write_text(f"{text} {name}")
+    (d / "DONE").write_text("{}")
+
+
+def test_export_copies_finished_trials_small_files_and_never_overwrites(tmp_path):
+    """Only finished trials go; only what is worth committing (no checkpoints or
+    trajectories); exporting again changes nothing; a different file of the same name in
+    the destination stops the export before anything is copied."""
+    sweep = load_sweep(SMOKE)
+    first, second = sweep.trials
+    root, dest = tmp_path / "sweep", tmp_path / "results"
+    _finished_trial(root, first, "one")
+    rows = export_trials(sweep, root, sweep.trials, dest)
+    assert [(r[0], r[2]) for r in rows] == [(first.id, "exported"), (second.id, "not done")]
+    folder = dest / first.scenario / f"{first.agent}_{sweep.name}_s{first.seed}"
+    assert rows[0][1] == folder
+    assert sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()) == [
+        "config.json", "eval_test_best/episodes.csv", "eval_test_best/eval.json", "policy.pt", "progress.csv"]
+    assert (folder / "policy.pt").read_text() == "one policy.pt"
+    assert export_trials(sweep, root, [first], dest)[0][2] == "up to date"
+    _finished_trial(root, second, "two")
+    (dest / second.scenario / export_name(sweep, second)).mkdir(parents=True)
+    (dest / second.scenario / export_name(sweep, second) / "progress.csv").write_text("an earlier run")
+    with pytest.raises(ValueError, match="progress.csv.*move them away"):
+        export_trials(sweep, root, sweep.trials, dest)
+    assert not (dest / second.scenario / export_name(sweep, second) / "config.json").exists()

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import time
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
@@ -430,3 +431,59 @@ def done_records(root: Path, trials: Sequence[Trial]) -> list[dict[str, Any]]:
         raise RuntimeError(f"sweep stopped with {len(unfinished)} trial(s) unfinished ({', '.join(unfinished)}); "
                            f"the same command resumes them from their checkpoints")
     return [json.loads((trial_dir(root, t) / "DONE").read_text()) for t in trials]
+
+
+# ---------------------------------------------------------------------- export
+#: What of a finished trial is worth committing: the run's config, its training log and its
+#: compact policy, and each evaluation's summary and per-episode rows (not checkpoints,
+#: replay buffers, TensorBoard events or trajectories).
+EXPORT_RUN_FILES = ("config.json", "progress.csv", "policy.pt")
+EXPORT_EVAL_FILES = ("eval.json", "episodes.csv")
+
+
+def _copy_into(src: Path, f: Any) -> None:
+    with src.open("rb") as r:
+        shutil.copyfileobj(r, f)
+
+
+def export_name(sweep: Sweep, trial: Trial) -> str:
+    """The exported folder's name under its scenario: `<agent>[_<variant>]_<sweep>_s<seed>`
+    (the sweep's name keeps it apart from earlier runs of the same agent and seed)."""
+    return "_".join([trial.agent, *([trial.variant] if trial.variant else []), sweep.name, f"s{trial.seed}"])
+
+
+def export_trials(sweep: Sweep, root: Path, trials: Sequence[Trial], dest: Path) -> list[tuple[str, Path, str]]:
+    """Copy each finished trial's small files (`EXPORT_RUN_FILES` of its run folder, the
+    `EXPORT_EVAL_FILES` of each eval_*/) to `dest/<scenario>/<export_name>/`, the layout
+    `scenerep report` and `scenerep evaluate --run` read. Unfinished trials are skipped;
+    a file already there with other content is an error (nothing is overwritten), the same
+    content is left as it is. Returns (trial id, folder, 'exported' | 'up to date' | 'not done')."""
+    import filecmp
+
+    root, dest = Path(root), Path(dest)
+    planned: list[tuple[Trial, Path, list[tuple[Path, Path]] | None]] = []
+    for trial in trials:
+        d = trial_dir(root, trial)
+        target = dest / trial.scenario / export_name(sweep, trial)
+        if not (d / "DONE").exists():
+            planned.append((trial, target, None))
+            continue
+        pairs = [(d / "run" / name, target / name) for name in EXPORT_RUN_FILES if (d / "run" / name).exists()]
+        for ev in sorted(d.glob("eval_*")):
+            pairs += [(ev / name, target / ev.name / name) for name in EXPORT_EVAL_FILES if (ev / name).exists()]
+        clash = [str(t) for s, t in pairs if t.exists() and not filecmp.cmp(s, t, shallow=False)]
+        if clash:
+            raise ValueError(f"{target} holds other files of the same name ({', '.join(clash)}): "
+                             f"move them away, or export to another folder")
+        planned.append((trial, target, pairs))
+    out: list[tuple[str, Path, str]] = []
+    for trial, target, pairs in planned:
+        if pairs is None:
+            out.append((trial.id, target, "not done"))
+            continue
+        todo = [(s, t) for s, t in pairs if not t.exists()]
+        for src, dst in todo:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(dst, lambda f, src=src: _copy_into(src, f))
+        out.append((trial.id, target, "exported" if todo else "up to date"))
+    return out

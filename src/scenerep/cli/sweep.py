@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from scenerep.cli.options import positive_int
-from scenerep.sweep import load_sweep, plan, run_sweep, select
+from scenerep.sweep import export_trials, load_sweep, plan, run_sweep, select
 
 
 def add_parser(sub) -> None:
@@ -25,6 +25,10 @@ def add_parser(sub) -> None:
                    help="train on this device; cuda asks Ray for the spec's gpus_per_trial (default 1) per trial")
     s.add_argument("--dry-run", action="store_true",
                    help="list the trials, their status and the expected CPU-hours, and run nothing")
+    s.add_argument("--export", default=None, metavar="DIR",
+                   help="run nothing: copy the finished trials' config.json, progress.csv, policy.pt and "
+                        "evaluations (eval.json, episodes.csv) to DIR/<scenario>/<agent>[_<variant>]_<sweep>_s<seed> "
+                        "(e.g. results/train, to commit them)")
     s.set_defaults(func=cmd_sweep)
 
 
@@ -34,6 +38,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if not trials:
         raise ValueError(f"no trial of {args.spec} matches --only {' '.join(args.only)}")
     out = Path(args.out)
+    if args.export is not None:
+        if args.dry_run:
+            raise ValueError("--export and --dry-run: give one of them")
+        rows = export_trials(sweep, out, trials, Path(args.export))
+        for trial_id, folder, status in rows:
+            print(f"[{trial_id}] {status}: {folder}")
+        print(f"sweep {sweep.name}: {sum(s != 'not done' for _, _, s in rows)} of {len(rows)} trial(s) in {args.export}")
+        return 0
     print(plan(out, sweep, trials), flush=True)
     if args.dry_run:
         return 0
