@@ -244,6 +244,21 @@ def test_a_run_without_a_best_window_has_its_last_policy_as_its_best_checkpoint(
     assert report.duplicates == 0
 
 
+def test_of_two_evaluations_of_one_seed_the_one_with_weights_counts(tmp_path):
+    """Equal episodes: the evaluation whose run kept its policy is counted (a re-run of an
+    earlier cell that had no weights), whatever the order of their paths."""
+    earlier = _run(tmp_path / "a", "mst", "left_turn", 0, lr=3e-4)
+    again = _run(tmp_path / "b", "mst", "left_turn", 0, lr=3e-4)
+    (again / "policy.pt").write_bytes(b"weights")
+    _evaluate(earlier, 45)
+    kept = _evaluate(again, 40)
+    build_report([tmp_path / "a", tmp_path / "b"], tmp_path / "report", reps=REPS)
+    rows = _rows(tmp_path / "report" / "table3_test_best.csv")
+    assert float(rows[0]["success_mean"]) == pytest.approx(80)
+    dup = _rows(tmp_path / "report" / "duplicates.csv")
+    assert len(dup) == 1 and dup[0]["counted"].endswith(str(Path(*kept.parts[-3:])))
+
+
 def test_sweep_layout_duplicates_and_older_eval_json(tmp_path):
     root = tmp_path / "sweep"
     a = _run(root, "mst", "left_turn", 0, layout="trial", lr=3e-4)

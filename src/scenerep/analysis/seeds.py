@@ -218,6 +218,13 @@ def variant_labels(agent: str, settings: list[dict[str, object]], defaults: dict
     return labels
 
 
+def _kept_weights(r: SeedResult) -> bool:
+    """Whether the run folder of an evaluation (RUN/eval_*/eval.json, or a sweep's
+    TRIAL/eval_*/eval.json beside TRIAL/run) holds its policy."""
+    folder = Path(r.path).parent.parent
+    return any((run / "policy.pt").exists() or (run / "checkpoints").is_dir() for run in (folder, folder / "run"))
+
+
 def group_methods(results: list[SeedResult], method: Callable[[SeedResult], str]
                   ) -> tuple[list[tuple[dict[str, object], list[SeedResult]]], list[tuple[SeedResult, SeedResult]]]:
     """Evaluations grouped over seeds as `group_over_seeds` does, but keyed by method name
@@ -225,7 +232,8 @@ def group_methods(results: list[SeedResult], method: Callable[[SeedResult], str]
     scenario, split and checkpoint; and a second evaluation of one seed in a group (the
     same run, checkpoint and split evaluated twice) is set aside, not an error. Returns the
     groups (each sorted by seed) and the (kept, dropped) pairs. Kept: the evaluation with
-    more episodes; on a tie, the first by path."""
+    more episodes; on a tie, one whose run folder kept its weights (so the cell can be
+    re-evaluated); then the first by path."""
     groups: dict[tuple, dict[object, list[SeedResult]]] = {}
     keys: dict[tuple, dict[str, object]] = {}
     for r in sorted(results, key=lambda r: str(r.path)):
@@ -240,7 +248,7 @@ def group_methods(results: list[SeedResult], method: Callable[[SeedResult], str]
     for k, by_seed in groups.items():
         kept = []
         for candidates in by_seed.values():  # in path order: max() keeps the first of equals
-            best = max(candidates, key=lambda r: r.summary["episodes"])
+            best = max(candidates, key=lambda r: (r.summary["episodes"], _kept_weights(r)))
             kept.append(best)
             duplicates += [(best, r) for r in candidates if r is not best]
         out.append((keys[k], sorted(kept, key=lambda r: (r.seed is None, r.seed or 0))))
