@@ -32,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 import time
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
@@ -52,16 +51,16 @@ from scenerep.registry import (
 )
 from scenerep.scenarios.catalog import get_scenario
 from scenerep.training.config import TrainConfig
+from scenerep.training.run_folder import CHECKPOINTS
 
 SPEC_SECTIONS = ("name", "description", "grid", "variants", "train", "settings", "evaluate", "resources", "estimate")
-CHECKPOINTS = ("best", "last")
 
 
 @dataclass(frozen=True)
 class EvalSpec:
     """The evaluations run after a trial's training."""
 
-    checkpoints: tuple[str, ...] = ("best", "last")
+    checkpoints: tuple[str, ...] = CHECKPOINTS
     split: str = "test"
     episodes: int = 50
 
@@ -441,11 +440,6 @@ EXPORT_RUN_FILES = ("config.json", "progress.csv", "policy.pt")
 EXPORT_EVAL_FILES = ("eval.json", "episodes.csv")
 
 
-def _copy_into(src: Path, f: Any) -> None:
-    with src.open("rb") as r:
-        shutil.copyfileobj(r, f)
-
-
 def export_name(sweep: Sweep, trial: Trial) -> str:
     """The exported folder's name under its scenario: `<agent>[_<variant>]_<sweep>_s<seed>`
     (the sweep's name keeps it apart from earlier runs of the same agent and seed)."""
@@ -484,6 +478,6 @@ def export_trials(sweep: Sweep, root: Path, trials: Sequence[Trial], dest: Path)
         todo = [(s, t) for s, t in pairs if not t.exists()]
         for src, dst in todo:
             dst.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write(dst, lambda f, src=src: _copy_into(src, f))
+            atomic_write(dst, lambda f, src=src: f.write(src.read_bytes()))
         out.append((trial.id, target, "exported" if todo else "up to date"))
     return out

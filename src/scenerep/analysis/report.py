@@ -52,6 +52,7 @@ from scenerep.analysis.seeds import (
     variant_labels,
 )
 from scenerep.runs import flat_settings, read_json
+from scenerep.training.run_folder import CHECKPOINTS, kept_weights
 
 if TYPE_CHECKING:
     from scenerep.sweep import Sweep, Trial
@@ -148,17 +149,6 @@ def _traffic(backend_kwargs: Any) -> dict[str, object]:
             for k, v in sorted(backend_kwargs.items())}
 
 
-def _weights(run: Path) -> list[str]:
-    """The weights a run folder kept: policy.pt (the sweep engine's), its checkpoints."""
-    found = ["policy.pt"] if (run / "policy.pt").is_file() else []
-    ck = run / "checkpoints"
-    if (ck / "best" / "agent.pt").is_file():
-        found.append("best checkpoint")
-    if (ck / "last" / "agent.pt").is_file() or (ck / "last.old" / "agent.pt").is_file():
-        found.append("last checkpoint")
-    return found
-
-
 def _read_run(path: Path, files: set[str]) -> RunInfo | Problem | None:
     """A run folder, the problem that keeps it out, or None where `path` is no run at all
     (a config.json of something else, with no progress.csv)."""
@@ -191,7 +181,7 @@ def _read_run(path: Path, files: set[str]) -> RunInfo | Problem | None:
     return RunInfo(path=path, agent=train["agent"], scenario=train["scenario"],
                    backend=str(env.get("backend") or settings.get("backend", "highway")), seed=train["seed"],
                    settings=settings, traffic=_traffic(env.get("backend_kwargs", train.get("backend_kwargs"))),
-                   steps=max(steps), progress=progress, weights=_weights(path),
+                   steps=max(steps), progress=progress, weights=kept_weights(path),
                    commits=_commits(config))
 
 
@@ -295,7 +285,7 @@ def discover(dirs: list[Path]) -> Found:
         if trained and r.seed is None:
             reason = ("a trained agent's evaluation that names no run (no run block in eval.json, no run folder "
                       "above it): its training seed is unknown")
-        elif trained and r.checkpoint not in ("best", "last"):
+        elif trained and r.checkpoint not in CHECKPOINTS:
             reason = (f"checkpoint unknown ({r.checkpoint!r}): eval.json does not record it and its folder is "
                       "not named eval_<split>_<best|last>")
         if reason is not None:
@@ -1532,7 +1522,7 @@ def build_report(dirs: list[Path], out: Path, split: str = "test", checkpoint: s
     """Read every evaluation and run folder under `dirs`; write REPORT `out`/report.md, a
     CSV per table and the figures. `reps`: bootstrap resamples per interval. `plans`: sweep
     specs whose cells the report checks off (done, started, missing, CPU-hours left)."""
-    if checkpoint not in ("best", "last"):
+    if checkpoint not in CHECKPOINTS:
         raise ValueError(f"checkpoint must be best or last, got {checkpoint!r}")
     if reps < 100:
         raise ValueError(f"reps must be at least 100 bootstrap resamples, got {reps}")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from scenerep.analysis.curves import differing_settings
 from scenerep.runs import flat_settings, run_settings
+from scenerep.training.run_folder import kept_weights
 
 RATES = ("success_rate", "collision_rate", "stagnation_rate")
 
@@ -222,7 +223,7 @@ def _kept_weights(r: SeedResult) -> bool:
     """Whether the run folder of an evaluation (RUN/eval_*/eval.json, or a sweep's
     TRIAL/eval_*/eval.json beside TRIAL/run) holds its policy."""
     folder = Path(r.path).parent.parent
-    return any((run / "policy.pt").exists() or (run / "checkpoints").is_dir() for run in (folder, folder / "run"))
+    return any(kept_weights(run) for run in (folder, folder / "run"))
 
 
 def group_methods(results: list[SeedResult], method: Callable[[SeedResult], str]

@@ -251,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="evaluate an agent on a scenario split")
     e.add_argument("--agent", type=_agent, help="a rule-based agent (random, rdm, careful)")
     e.add_argument("--run", help="a training run folder: evaluates its best checkpoint")
-    e.add_argument("--checkpoint", default="best", choices=("best", "last"))
+    e.add_argument("--checkpoint", default="best", choices=CHECKPOINTS)
     e.add_argument("--scenario", type=_scenario, help=f"one of: {', '.join(SCENARIOS)}")
     e.add_argument("--backend", choices=BACKENDS)
     e.add_argument("--split", default="test", choices=SPLITS)

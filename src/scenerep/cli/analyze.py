@@ -10,6 +10,7 @@ from pathlib import Path
 from scenerep.cli.options import nonnegative_int, positive_float, positive_int
 from scenerep.scenarios.catalog import SCENARIOS, SPLITS, get_scenario
 from scenerep.training.config import DEVICES
+from scenerep.training.run_folder import CHECKPOINTS
 
 
 def _scenario(name: str) -> str:
@@ -86,7 +87,7 @@ def _common(p: argparse.ArgumentParser, scenario_required: bool = True) -> None:
 
 
 def _model(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default="best", choices=("best", "last"))
+    p.add_argument("--checkpoint", default="best", choices=CHECKPOINTS)
     p.add_argument("--device", default="cpu", choices=DEVICES)
     p.add_argument("--threads", type=nonnegative_int, default=1, help="torch threads (default 1; 0: torch's own)")
 

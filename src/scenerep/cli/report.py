@@ -8,6 +8,7 @@ from pathlib import Path
 
 from scenerep.cli.options import positive_int
 from scenerep.scenarios.catalog import SPLITS
+from scenerep.training.run_folder import CHECKPOINTS
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -38,7 +39,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("dirs", nargs="+", metavar="DIR", help="folders to search (recursively)")
     p.add_argument("--out", required=True, metavar="REPORT", help="folder for report.md, the CSVs and PNGs")
     p.add_argument("--split", default="test", choices=SPLITS, help="the split of the tables (default: test)")
-    p.add_argument("--checkpoint", default="best", choices=("best", "last"),
+    p.add_argument("--checkpoint", default="best", choices=CHECKPOINTS,
                    help="the checkpoint of the main tables (default: best, the paper's protocol)")
     p.add_argument("--reps", type=positive_int, default=2000, help="bootstrap resamples per interval (default 2000)")
     p.add_argument("--plan", action="append", default=None, metavar="SPEC",

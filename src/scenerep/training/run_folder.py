@@ -158,6 +158,18 @@ def write_policy_file(out: Path, which: str, policy_state: dict, config: dict, c
 CHECKPOINTS = ("best", "last")
 
 
+def kept_weights(run: Path) -> list[str]:
+    """The weights a run folder kept: policy.pt (the sweep engine's), its checkpoints."""
+    run = Path(run)
+    found = [POLICY_FILE] if (run / POLICY_FILE).is_file() else []
+    ck = run / "checkpoints"
+    if (ck / "best" / "agent.pt").is_file():
+        found.append("best checkpoint")
+    if (ck / "last" / "agent.pt").is_file() or (ck / "last.old" / "agent.pt").is_file():
+        found.append("last checkpoint")
+    return found
+
+
 def preference(which: str) -> tuple[str, ...]:
     """The policies that answer a request for `which`, in order: a run without a best
     window yet gives its last one."""
