@@ -213,7 +213,8 @@ def test_an_option_of_another_agent_is_an_error(tmp_path, capsys):
 
 
 # ------------------------------------------------------------- Decision Transformer
-def test_dt_trains_offline_from_a_dataset_and_evaluates(tmp_path):
+def test_dt_trains_offline_from_a_dataset_and_evaluates(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # paths are given relative to it, as from a repository's root
     env = ScenarioEnv("overtake", "train", frame_skip=3)
     rng = np.random.default_rng(0)
     episodes = [record_episode(env, lambda obs: rng.uniform(-1, 1, 2), i)[0] for i in range(3)]
@@ -222,17 +223,23 @@ def test_dt_trains_offline_from_a_dataset_and_evaluates(tmp_path):
             "backend_kwargs": {"flow_scale": 0.5}}
     path = EpisodeDataset.from_episodes(episodes, meta).save(tmp_path / "data.npz")
     run = tmp_path / "dt"
-    args = ["train", "--agent", "dt", "--dataset", str(path), "--steps", "20", "--log-every", "10",
-            "--batch-size", "4", "--context", "5", "--warmup-steps", "5", "--out", str(run)]
+    args = ["train", "--agent", "dt", "--dataset", "data.npz", "--steps", "20", "--log-every", "10",
+            "--batch-size", "4", "--context", "5", "--warmup-steps", "5", "--out", "dt"]
     assert main(args) == 0
     rows = list(csv.DictReader(open(run / "progress.csv")))
     assert [int(r["step"]) for r in rows] == [10, 20] and np.isfinite(float(rows[-1]["loss_action"]))
     config = json.loads((run / "config.json").read_text())
     assert config["dataset"]["episodes"] == 3 and config["agent"]["context"] == 5
+    assert config["dataset"]["path"] == "data.npz"  # relative: no machine path in a committed run
     assert config["env"]["backend_kwargs"] == {"flow_scale": 0.5}  # the data's traffic, for evaluate --run
     # Resume extends the run.
     assert main(["train", "--out", str(run), "--resume", "--steps", "30"]) == 0
     assert int(list(csv.DictReader(open(run / "progress.csv")))[-1]["step"]) == 30
+    # From elsewhere the recorded relative path is not found: a clear error, then --dataset.
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert main(["train", "--out", str(run), "--resume", "--steps", "40"]) == 2
+    assert main(["train", "--out", str(run), "--resume", "--steps", "40", "--dataset", str(path)]) == 0
     assert main(["evaluate", "--run", str(run), "--episodes", "1", "--out", str(tmp_path / "ev")]) == 0
     # No dataset: a clear error.
     assert main(["train", "--agent", "dt", "--out", str(tmp_path / "nodata")]) == 2

@@ -337,6 +337,19 @@ def test_an_interrupted_collection_resumes_to_the_same_dataset(tiny_run, tmp_pat
     assert not partial.exists()
 
 
+def test_the_source_run_is_recorded_relative_to_the_working_directory(tiny_run, monkeypatch):
+    """From the directory above the run (as from a repository's root) the dataset names the
+    run relatively, and a partial collection so recorded still resumes."""
+    monkeypatch.chdir(tiny_run.parent)
+    out = tiny_run.parent / "rel.npz"
+    collect_dataset("run", 5, out=out, max_attempts=1, device="cpu", progress=False, save_every=1)
+    meta = EpisodeDataset.load(out).meta
+    assert meta["source_run"] == "run"
+    out.rename(tiny_run.parent / "rel.npz.partial.npz")
+    more = collect_dataset(tiny_run, 5, out=out, max_attempts=2, device="cpu", progress=False, resume=True)
+    assert more.meta["episodes_attempted"] == 2 and more.meta["source_run"] == "run"
+
+
 def test_the_last_checkpoint_can_drive_the_collector(tiny_run, tmp_path):
     """`checkpoint='last'` loads the run's end (for a run whose best window tested worse);
     the dataset's record says so, a partial collection from another checkpoint is refused

@@ -26,7 +26,7 @@ from scenerep.data.episodes import Episode, EpisodeDataset
 from scenerep.envs.action import ACTION_DIM
 from scenerep.envs.episode import StepRecord, run_episode
 from scenerep.envs.scenario_env import ScenarioEnv
-from scenerep.files import git_commit
+from scenerep.files import git_commit, recorded_path
 from scenerep.runs import load_agent, run_env_kwargs
 from scenerep.scene.spaces import OBS_KEYS, observation_space
 from scenerep.training.run_folder import CHECKPOINTS
@@ -122,7 +122,7 @@ def collect_dataset(
         done = EpisodeDataset.load(partial)
         was = done.meta.get("source_checkpoint") or {}
         now = config.get("checkpoint") or {}
-        if (done.meta.get("source_run") != str(run.resolve()) or done.meta.get("scenario") != scenario
+        if (Path(done.meta.get("source_run", "")).resolve() != run.resolve() or done.meta.get("scenario") != scenario
                 or was.get("which") != now.get("which")):
             env.close()
             raise ValueError(f"{partial} was collected from {done.meta.get('source_run')} "
@@ -136,7 +136,7 @@ def collect_dataset(
     def meta() -> dict:
         """The dataset's record of where its episodes came from (so far)."""
         return {
-            "source_run": str(run.resolve()),
+            "source_run": recorded_path(run),
             "source_git_commit": config.get("git_commit"),
             "source_checkpoint": config.get("checkpoint"),
             "collector_git_commit": git_commit(),

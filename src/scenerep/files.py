@@ -30,6 +30,18 @@ def atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
         raise
 
 
+def recorded_path(path: str | Path) -> str:
+    """How a run or dataset records a path it names: relative to the working directory when
+    the path lies under it (a repository's `results/...`, readable on another machine from
+    the same place), absolute otherwise. Reading it back with `Path(...)` resolves against
+    the working directory, as the CLI's own arguments do."""
+    full = Path(path).resolve()
+    try:
+        return str(full.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(full)
+
+
 def git_commit() -> str | None:
     """The commit of the scenerep source tree, if it is a git checkout."""
     try:

@@ -25,7 +25,7 @@ import scenerep
 from scenerep.agents.common import NonFiniteLossError
 from scenerep.agents.dt import DTAgent, DTConfig
 from scenerep.data.episodes import EpisodeDataset
-from scenerep.files import git_commit
+from scenerep.files import git_commit, recorded_path
 from scenerep.scene.spaces import StateConfig
 from scenerep.training.checkpoint import load_checkpoint
 from scenerep.training.config import TrainConfig, resolve_device
@@ -59,7 +59,11 @@ def train_offline(train: TrainConfig, cfg: DTConfig, out: Path, dataset: str | P
     check_run_folder(out, resume)
     if resume:
         saved = json.loads((out / "config.json").read_text())
-        dataset = dataset or saved["dataset"]["path"]
+        if dataset is None:
+            dataset = saved["dataset"]["path"]
+            if not Path(dataset).exists():
+                raise ValueError(f"{out}/config.json names dataset {dataset}, not found from {Path.cwd()} "
+                                 f"(a relative path is read from where training started): give --dataset FILE")
     if dataset is None:
         raise ValueError("agent 'dt' trains offline: give --dataset FILE (made by `scenerep collect --run RUN`)")
     if train.threads > 0:
@@ -87,7 +91,7 @@ def train_offline(train: TrainConfig, cfg: DTConfig, out: Path, dataset: str | P
         "agent": cfg.to_dict(),
         "env": {"scenario": meta["scenario"], "split": meta["split"], "backend": train.backend,
                 "frame_skip": meta["frame_skip"], "state": meta["state"], "backend_kwargs": train.backend_kwargs, "raster": None},
-        "dataset": {"path": str(Path(dataset).resolve()), "episodes": len(data), "steps": data.num_steps,
+        "dataset": {"path": recorded_path(dataset), "episodes": len(data), "steps": data.num_steps,
                     "meta": meta},
         "device": str(device),
         "scenerep_version": scenerep.__version__,
