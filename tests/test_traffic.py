@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import itertools
 
+import numpy as np
 import pytest
+from highway_env.road.lane import CircularLane, StraightLane
+from highway_env.road.road import Road
 
-from scenerep.backends.highway.traffic import TrafficVehicle
+from scenerep.backends.highway.traffic import NEIGHBOUR_MARGIN, TrafficVehicle, _on_lane_box
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.scenarios.catalog import get_scenario, parse_drivers, with_drivers
 
@@ -256,3 +259,52 @@ def test_a_scenario_names_its_own_arrivals_and_the_option_overrides_them():
     assert make_backend("highway", spec, "train").signal == (40.0, 0.75)
     assert make_backend("highway", spec, "train", arrivals="poisson").signal is None
     assert make_backend("highway", spec, "train", arrivals="platoons:20:0.5").signal == (20.0, 0.5)
+
+
+@pytest.mark.parametrize("scenario", ["left_turn", "roundabout_a"])
+def test_the_act_phase_neighbour_search_finds_highway_envs_leaders_and_followers(scenario, monkeypatch):
+    """`JunctionRoad.neighbour_vehicles` (each lane's cars found once per act phase, among
+    those in the lane's box) answers as highway-env's scan of every car does, for every
+    car asking about every lane of the network, on busy traffic over many steps."""
+    checked = []
+    real_act = Road.act
+
+    def act_and_compare(road):
+        lanes = [(a, b, i) for a, to in road.network.graph.items() for b, ls in to.items() for i in range(len(ls))]
+        for v in road.vehicles:
+            for lane_index in lanes + [None]:
+                assert road.neighbour_vehicles(v, lane_index) == Road.neighbour_vehicles(road, v, lane_index)
+                checked.append(1)
+        real_act(road)
+
+    env = ScenarioEnv(scenario, backend_kwargs={"flow_scale": 2.0})
+    env.reset(seed=4)
+    monkeypatch.setattr(Road, "act", act_and_compare)
+    for _ in range(30):
+        env.backend.step()
+    env.close()
+    assert len(checked) > 30 * 10 * 20
+
+
+@pytest.mark.parametrize("lane", [
+    StraightLane([0.0, 0.0], [30.0, 10.0], width=3.5),
+    CircularLane([5.0, -2.0], 20.0, 0.3, 2.2, clockwise=True, width=4.0),
+    CircularLane([0.0, 0.0], 12.0, 1.0, -4.0, clockwise=False, width=4.0),  # more than half a circle
+])
+def test_a_lanes_box_holds_every_position_on_the_lane(lane):
+    """The box that narrows the neighbour search must hold every position `on_lane`
+    accepts with the search's margin, or a leader would go unseen."""
+    x0, y0, x1, y1 = _on_lane_box(lane, margin=NEIGHBOUR_MARGIN)
+    rng = np.random.default_rng(0)
+    lo, hi = np.array([x0, y0]) - 30.0, np.array([x1, y1]) + 30.0
+    points = rng.uniform(lo, hi, size=(20000, 2))
+    on = [p for p in points if lane.on_lane(p, margin=NEIGHBOUR_MARGIN)]
+    assert len(on) > 500
+    for p in on:
+        assert x0 <= p[0] <= x1 and y0 <= p[1] <= y1
+    # ... and positions right at the lane's edges and ends.
+    for s in np.linspace(-lane.VEHICLE_LENGTH, lane.length + lane.VEHICLE_LENGTH - 1e-9, 200):
+        for lat in (-lane.width / 2 - NEIGHBOUR_MARGIN, lane.width / 2 + NEIGHBOUR_MARGIN):
+            p = lane.position(s, lat)
+            if lane.on_lane(p, margin=NEIGHBOUR_MARGIN):
+                assert x0 <= p[0] <= x1 and y0 <= p[1] <= y1

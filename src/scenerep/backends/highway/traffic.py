@@ -38,12 +38,15 @@ entrances, each feeding its own lane) are no conflict between traffic cars.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
+from highway_env.road.lane import CircularLane, StraightLane
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.objects import Landmark
 
 from scenerep.backends.highway import junction_model
 from scenerep.scenarios.catalog import DriverDistribution
@@ -273,12 +276,53 @@ class TrafficVehicle(IDMVehicle):
         return self._force_draw
 
 
+#: Answers about a road network's fixed geometry (`_connects`, `_on_lane_box`), kept
+#: while the network lives: a scenario's network serves all its episodes.
+_CONNECTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_LANE_BOXES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _connects(net, lane_index, next_road: tuple[str, str]) -> bool:
-    """Whether the end of `lane_index` meets the start of a lane of `next_road`."""
-    end = net.get_lane(lane_index).position(net.get_lane(lane_index).length, 0)
-    return any(
-        np.linalg.norm(lane.position(0, 0) - end) < 1.0 for lane in net.graph[next_road[0]][next_road[1]]
-    )
+    """Whether the end of `lane_index` meets the start of a lane of `next_road` (computed
+    once per network: every car asks on every step)."""
+    known = _CONNECTS.setdefault(net, {})
+    key = (lane_index, next_road)
+    if key not in known:
+        end = net.get_lane(lane_index).position(net.get_lane(lane_index).length, 0)
+        known[key] = any(
+            np.linalg.norm(lane.position(0, 0) - end) < 1.0 for lane in net.graph[next_road[0]][next_road[1]]
+        )
+    return known[key]
+
+
+NEIGHBOUR_MARGIN = 1  # m beyond a lane's half width: highway-env's neighbour search
+
+
+def _on_lane_box(lane, margin: float) -> tuple[float, float, float, float] | None:
+    """An axis-aligned box (x0, y0, x1, y1) holding every position `lane.on_lane(...,
+    margin)` accepts (|lateral| <= width / 2 + margin, longitudinal within a vehicle length
+    of the lane's ends), padded; None for a lane type it does not know (then every vehicle
+    is tested)."""
+    half = lane.width / 2 + margin
+    ext = lane.VEHICLE_LENGTH
+    if type(lane) is StraightLane:
+        pts = [lane.start + s * lane.direction + lat * lane.direction_lateral
+               for s in (-ext, lane.length + ext) for lat in (-half, half)]
+        pts_P2 = np.array(pts)
+        pad = 0.01
+    elif type(lane) is CircularLane:
+        # local_coordinates wraps the angle to within pi of the start phase.
+        s_lo, s_hi = max(-ext, -np.pi * lane.radius), min(lane.length + ext, np.pi * lane.radius)
+        phi_K = lane.direction * np.linspace(s_lo, s_hi, 2 + int(np.ceil((s_hi - s_lo) / lane.radius / 0.05))) / lane.radius
+        phi_K = phi_K + lane.start_phase
+        r_out, r_in = lane.radius + half, max(lane.radius - half, 0.0)
+        ring_K2 = np.stack([np.cos(phi_K), np.sin(phi_K)], axis=1)
+        pts_P2 = np.concatenate([lane.center + r_out * ring_K2, lane.center + r_in * ring_K2])
+        pad = r_out * (1.0 - np.cos(0.05)) + 0.01  # the arc between two samples bulges out this far at most
+    else:
+        return None
+    (x0, y0), (x1, y1) = pts_P2.min(axis=0) - pad, pts_P2.max(axis=0) + pad
+    return float(x0), float(y0), float(x1), float(y1)
 
 
 class JunctionRoad(Road):
@@ -303,6 +347,61 @@ class JunctionRoad(Road):
         self.ego = None
         self.steps = 0
         self._ignores: dict[tuple, bool] = {}
+        # During the act phase (else None): its vehicles and their positions; and each
+        # lane's on-lane vehicles found so far in it, and each lane's box (`neighbour_vehicles`).
+        self._act: tuple[list, list[tuple[float, float]]] | None = None
+        self._on_lane: dict[tuple, list[tuple[float, object]]] = {}
+        self._boxes = _LANE_BOXES.setdefault(network, {})
+
+    def act(self) -> None:
+        """Every vehicle decides on the same positions, so the vehicles on a lane are
+        found once per lane for the whole act phase (`neighbour_vehicles`)."""
+        others = [v for v in self.vehicles + self.objects if not isinstance(v, Landmark)]
+        self._act = (others, [(float(v.position[0]), float(v.position[1])) for v in others])
+        self._on_lane = {}
+        try:
+            super().act()
+        finally:
+            self._act = None
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        """highway-env's leader and follower of `vehicle` on `lane_index`, the same
+        vehicles found with the same arithmetic, for less: highway-env projects every
+        vehicle onto the lane on every call (about 40% of a roundabout step). During the
+        act phase each lane's on-lane vehicles are found once, and only among the vehicles
+        inside the lane's bounding box (which holds every point `on_lane` accepts)."""
+        if self._act is None or self.neighbour_vehicles_connected_lanes:
+            return super().neighbour_vehicles(vehicle, lane_index)
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lane = self.network.get_lane(lane_index)
+        on = self._on_lane.get(lane_index)
+        if on is None:
+            if lane_index not in self._boxes:
+                self._boxes[lane_index] = _on_lane_box(lane, margin=NEIGHBOUR_MARGIN)
+            others, xy = self._act
+            box = self._boxes[lane_index]
+            if box is not None:  # a few comparisons per car, in Python: cheaper than numpy for a dozen cars
+                x0, y0, x1, y1 = box
+                others = [v for v, (x, y) in zip(others, xy) if x0 <= x <= x1 and y0 <= y <= y1]
+            on = []
+            for v in others:
+                s_v, lat_v = lane.local_coordinates(v.position)
+                if lane.on_lane(v.position, s_v, lat_v, margin=NEIGHBOUR_MARGIN):
+                    on.append((s_v, v))
+            self._on_lane[lane_index] = on
+        s = lane.local_coordinates(vehicle.position)[0]
+        s_front = s_rear = None
+        v_front = v_rear = None
+        for s_v, v in on:
+            if v is vehicle:
+                continue
+            if s <= s_v and (s_front is None or s_v <= s_front):
+                s_front, v_front = s_v, v
+            if s_v < s and (s_rear is None or s_v > s_rear):
+                s_rear, v_rear = s_v, v
+        return v_front, v_rear
 
     def step(self, dt: float) -> None:
         self.steps += 1
