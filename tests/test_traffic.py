@@ -270,7 +270,8 @@ def test_the_act_phase_neighbour_search_finds_highway_envs_leaders_and_followers
     real_act = Road.act
 
     def act_and_compare(road):
-        lanes = [(a, b, i) for a, to in road.network.graph.items() for b, ls in to.items() for i in range(len(ls))]
+        graph = road.network.graph
+        lanes = [(a, b, i) for a, to in graph.items() for b, ls in to.items() for i in range(len(ls))]
         for v in road.vehicles:
             for lane_index in lanes + [None]:
                 assert road.neighbour_vehicles(v, lane_index) == Road.neighbour_vehicles(road, v, lane_index)

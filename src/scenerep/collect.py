@@ -122,7 +122,8 @@ def collect_dataset(
         done = EpisodeDataset.load(partial)
         was = done.meta.get("source_checkpoint") or {}
         now = config.get("checkpoint") or {}
-        if (Path(done.meta.get("source_run", "")).resolve() != run.resolve() or done.meta.get("scenario") != scenario
+        same_run = Path(done.meta.get("source_run", "")).resolve() == run.resolve()
+        if (not same_run or done.meta.get("scenario") != scenario
                 or was.get("which") != now.get("which")):
             env.close()
             raise ValueError(f"{partial} was collected from {done.meta.get('source_run')} "

@@ -296,6 +296,7 @@ def _connects(net, lane_index, next_road: tuple[str, str]) -> bool:
 
 
 NEIGHBOUR_MARGIN = 1  # m beyond a lane's half width: highway-env's neighbour search
+_ARC_STEP = 0.05  # rad between the samples of a circular lane's box
 
 
 def _on_lane_box(lane, margin: float) -> tuple[float, float, float, float] | None:
@@ -313,12 +314,12 @@ def _on_lane_box(lane, margin: float) -> tuple[float, float, float, float] | Non
     elif type(lane) is CircularLane:
         # local_coordinates wraps the angle to within pi of the start phase.
         s_lo, s_hi = max(-ext, -np.pi * lane.radius), min(lane.length + ext, np.pi * lane.radius)
-        phi_K = lane.direction * np.linspace(s_lo, s_hi, 2 + int(np.ceil((s_hi - s_lo) / lane.radius / 0.05))) / lane.radius
-        phi_K = phi_K + lane.start_phase
+        samples = 2 + int(np.ceil((s_hi - s_lo) / lane.radius / _ARC_STEP))
+        phi_K = lane.direction * np.linspace(s_lo, s_hi, samples) / lane.radius + lane.start_phase
         r_out, r_in = lane.radius + half, max(lane.radius - half, 0.0)
         ring_K2 = np.stack([np.cos(phi_K), np.sin(phi_K)], axis=1)
         pts_P2 = np.concatenate([lane.center + r_out * ring_K2, lane.center + r_in * ring_K2])
-        pad = r_out * (1.0 - np.cos(0.05)) + 0.01  # the arc between two samples bulges out this far at most
+        pad = r_out * (1.0 - np.cos(_ARC_STEP)) + 0.01  # the arc between two samples bulges out this far at most
     else:
         return None
     (x0, y0), (x1, y1) = pts_P2.min(axis=0) - pad, pts_P2.max(axis=0) + pad
