@@ -407,6 +407,26 @@ def test_the_plan_lists_done_started_and_missing_seeds_with_the_hours_left(tmp_p
         build_report([root], tmp_path / "report", reps=REPS, plans=[tmp_path / "none.toml"])
 
 
+def test_a_run_whose_last_row_is_within_a_logging_interval_of_its_steps_is_done(tmp_path):
+    """Progress rows every 200 of 1 100 steps end at 1 000 (a DT's 2 500 updates end on a row
+    at 2 400): trained. A run whose rows stop at 800 stopped early."""
+    spec = tmp_path / "plan.toml"
+    spec.write_text('name = "mini"\n[grid]\nagents = ["mst"]\nscenarios = ["left_turn"]\nseeds = [0, 1]\n'
+                    '[train]\nsteps = 1100\n[settings]\nlr = 1e-4\ninit_alpha = 1.0\n'
+                    '[evaluate]\ncheckpoints = ["best"]\n')
+    root = tmp_path / "runs"
+    for seed in (0, 1):
+        run = _run(root, "mst", "left_turn", seed, steps=1100)
+        (run / "policy.pt").write_bytes(b"weights")
+        _evaluate(run, 30, which="best")
+    with open(run / "progress.csv") as f:  # seed 1: rows up to 800
+        rows = f.read().splitlines()[:5]
+    (run / "progress.csv").write_text("\n".join(rows) + "\n")
+    build_report([root], tmp_path / "report", reps=REPS, plans=[spec])
+    row = next(r for r in _rows(tmp_path / "report" / "plan_mini.csv") if r["agent"] == "mst")
+    assert (row["done"], row["partial_steps"]) == ("0", "1:800")
+
+
 def test_the_papers_order_is_checked_pair_by_pair_with_the_intervals(tmp_path):
     """Paper, left turn: scenerep 94 > mst 88 > RDM 2. Ours: mst 90% > RDM 40% > scenerep 20%;
     a pair is resolved where the Wilson intervals are disjoint; the README gets the summary."""

@@ -17,6 +17,7 @@ import pytest
 
 from scenerep.sweep import (
     done_records,
+    dt_source,
     estimate_hours,
     export_name,
     export_trials,
@@ -43,7 +44,11 @@ def test_the_paper_grids():
     assert {t.scenario for t in table2.trials} == {"left_turn", "double_merge", "roundabout_a", "roundabout_b",
                                                   "roundabout_c"}
     assert {t.seed for t in table2.trials} == set(range(5))
-    assert all(t.train["steps"] == 100_000 for t in table2.trials if t.learned)
+    assert all(t.train["steps"] == 100_000 for t in table2.trials if t.learned and not t.offline)
+    dt = [t for t in table2.trials if t.offline]  # the paper's DT: 500 episodes of the best scenerep or mst run
+    assert [(t.scenario, t.seed, t.train["steps"]) for t in dt] == [(s, 0, 2500) for s in sorted(
+        {t.scenario for t in table2.trials}, key=[t.scenario for t in table2.trials].index)]
+    assert all(t.offline["sources"] == ["scenerep", "mst"] and t.offline["episodes"] == 500 for t in dt)
     tg = load_sweep(EXPERIMENTS / "tg_sweep.toml")
     assert sorted({t.settings["slt_horizon"] for t in tg.trials}) == [0, 3, 5, 10, 20]
     # [train.left_turn] gives the left turn the committed runs' traffic, and only the left turn
@@ -61,7 +66,14 @@ def test_the_paper_grids():
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[settings]\nlearning_rate=1\n", "learning_rate"),
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train]\nstep=5\n", r"\[train\] has no field"),
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[gird]\n", "unknown section"),
-    ("[grid]\nagents=['dt']\nscenarios=['overtake']\nseeds=[0]\n", "offline"),
+    ("[grid]\nagents=['dt']\nscenarios=['overtake']\nseeds=[0]\n", r"offline.*\[dt\] section"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[dt]\nsources=['rdm']\n", "learned agents of"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[dt]\nsources=['mst']\nepisode=5\n",
+     r"\[dt\] has no key\(s\) \['episode'\]"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[dt]\nsources=['mst']\nsteps=0\n", "steps must be >= 1"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[settings.dt]\ncontext=5\n", r"needs a \[dt\] section"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[dt]\nsources=['mst']\n[settings.dt]\nwidth=5\n",
+     r"\[settings.dt\] has no field"),
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[settings]\nwidth=15\nheads=2\n", "divisible"),
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\n", "seeds must be a non-empty list"),
     ("[grid\n", "not valid TOML"),
@@ -262,3 +274,100 @@ def test_export_copies_finished_trials_small_files_and_never_overwrites(tmp_path
     with pytest.raises(ValueError, match="progress.csv.*move them away"):
         export_trials(sweep, root, sweep.trials, dest)
     assert not (dest / second.scenario / export_name(sweep, second) / "config.json").exists()
+
+
+# ---------------------------------------------------------------------- the Decision Transformer
+DT_SPEC = """
+name = "dtsmoke"
+[grid]
+agents = ["mst", "rdm"]
+scenarios = ["overtake"]
+seeds = [0]
+[train]
+steps = 60
+frame_skip = 3
+log_every = 20
+checkpoint_every = 1
+overlap = false
+[settings]
+warmup_steps = 20
+batch_size = 4
+buffer_size = 200
+width = 16
+heads = 2
+[settings.dt]
+context = 5
+[dt]
+sources = ["mst"]
+episodes = 2
+max_attempts = 12
+steps = 20
+[evaluate]
+checkpoints = ["best", "last"]
+episodes = 1
+"""
+
+
+def test_dt_trials_learn_from_the_best_finished_source_run(tmp_path, monkeypatch):
+    """A [dt] section adds one trial per scenario (and DT seed), after the grid's: it collects
+    from the best-testing finished source trial, trains offline and is tested once; a second
+    run of it does nothing again."""
+    from scenerep.runs import load_agent
+    from scenerep.sweep import run_trial
+
+    spec = tmp_path / "dt.toml"
+    spec.write_text(DT_SPEC)
+    sweep = load_sweep(spec)
+    assert [t.id for t in sweep.trials] == ["mst_overtake_s0", "rdm_overtake", "dt_overtake_s0"]
+    src, _, dt = sweep.trials
+    assert dt.offline == {"sources": ["mst"], "episodes": 2, "max_attempts": 12}
+    # [settings] where DT has the field, then [settings.dt]
+    assert dt.settings == {"warmup_steps": 20, "batch_size": 4, "heads": 2, "context": 5}
+    assert dt.train["steps"] == 20 and "frame_skip" not in dt.train  # its frame skip is its data's
+    assert dt.evaluate.checkpoints == ("best",)  # offline training keeps one policy
+    monkeypatch.chdir(tmp_path)  # paths recorded relative to it, as from a repository's root
+    root = Path("out")
+    with pytest.raises(RuntimeError, match="no finished trial of mst on overtake"):
+        dt_source(root, dt)
+    run_trial(root, src, device="cpu", progress=False)
+    record = run_trial(root, dt, device="cpu", progress=False)
+    best = max(("best", "last"), key=lambda c: (json.loads((trial_dir(root, src) / "DONE").read_text())
+                                                ["evaluations"][c], c == "best"))
+    assert record["source"]["trial"] == "mst_overtake_s0" and record["source"]["checkpoint"] == best
+    assert record["steps"] == 20 and set(record["evaluations"]) == {"best"}
+    d = trial_dir(root, dt)
+    config = json.loads((d / "run" / "config.json").read_text())
+    assert config["dataset"]["path"] == "out/trials/dt_overtake_s0/data.npz"
+    assert config["dataset"]["meta"]["source_run"] == "out/trials/mst_overtake_s0/run"
+    # the checkpoint the source's `best` loads (its last, where it never had a best window)
+    _, src_config = load_agent(trial_dir(root, src) / "run", best, device="cpu")
+    assert config["dataset"]["meta"]["source_checkpoint"] == src_config["checkpoint"]
+    assert config["env"]["frame_skip"] == 3 and config["agent"]["context"] == 5
+    assert json.loads((d / "eval_test_best" / "eval.json").read_text())["agent"] == "dt"
+    mtimes = [p.stat().st_mtime_ns for p in (d / "data.npz", d / "run" / "policy.pt")]
+    (d / "DONE").unlink()  # a trial stopped after its work: nothing is collected or trained again
+    assert run_trial(root, dt, device="cpu", progress=False)["source"] == record["source"]
+    assert [p.stat().st_mtime_ns for p in (d / "data.npz", d / "run" / "policy.pt")] == mtimes
+
+
+def test_the_dt_source_is_the_best_testing_checkpoint(tmp_path):
+    spec = tmp_path / "dt.toml"
+    spec.write_text(DT_SPEC.replace('sources = ["mst"]', 'sources = ["mst", "scenerep"]')
+                    .replace('agents = ["mst", "rdm"]', 'agents = ["mst", "scenerep", "rdm"]')
+                    .replace("seeds = [0]", "seeds = [0, 1]"))
+    dt = select(load_sweep(spec).trials, ["agent=dt", "seed=0"])
+    assert [t.id for t in dt] == ["dt_overtake_s0"]  # DT seeds default to the grid's first
+
+    def done(trial_id, agent, seed, scenario="overtake", **evals):
+        (tmp_path / "trials" / trial_id).mkdir(parents=True)
+        (tmp_path / "trials" / trial_id / "DONE").write_text(json.dumps(
+            {"trial": trial_id, "agent": agent, "scenario": scenario, "seed": seed, "evaluations": evals}))
+
+    done("mst_overtake_s0", "mst", 0, best=0.6, last=0.7)
+    done("mst_overtake_s1", "mst", 1, best=0.8, last=0.5)
+    done("mst_left_turn_s0", "mst", 0, scenario="left_turn", best=1.0)  # another scenario
+    done("rdm_overtake", "rdm", None, rule_based=0.9)  # not a source
+    assert dt_source(tmp_path, dt[0]) == {"trial": "mst_overtake_s1", "checkpoint": "best", "test_success": 0.8}
+    done("scenerep_overtake_s1", "scenerep", 1, best=0.7, last=0.8)  # a tie: best checkpoints first, then seed
+    done("scenerep_overtake_s0", "scenerep", 0, best=0.5, last=0.8)
+    assert dt_source(tmp_path, dt[0])["trial"] == "mst_overtake_s1"

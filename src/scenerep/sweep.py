@@ -10,6 +10,8 @@ folder, resumes every unfinished trial and skips the finished ones (`DONE`). Lay
     OUT/trials/<trial>/run/                 the run folder (config.json, progress.csv, policy.pt, checkpoints/)
     OUT/trials/<trial>/eval_<split>_<ckpt>/ eval.json, episodes.csv, trajectories/
     OUT/trials/<trial>/DONE                 written last: what the trial did
+    OUT/trials/dt_<scenario>_s<seed>/       a Decision Transformer trial: source.json (the run it
+                                            learns from), data.npz (its collected episodes), run/, eval_*/
 
 A spec (see experiments/*.toml):
 
@@ -21,6 +23,10 @@ A spec (see experiments/*.toml):
     [settings]   agent settings applied to every agent whose config has the field;
                  [settings.<agent>] for one agent only
     [evaluate]   checkpoints (best, last), split, episodes
+    [dt]         the Decision Transformer (optional): sources (agents of the grid), seeds,
+                 episodes (successful ones to collect), steps (its updates), max_attempts;
+                 its settings under [settings.dt]. Its trials run after the others: each
+                 collects from the best-testing finished source trial of its scenario
     [resources]  cpus_per_trial, gpus_per_trial
     [estimate]   steps_per_s per agent, or per `agent/variant` (measured figures, for --dry-run);
                  scenario_cost: how many times a step of a scenario costs a step of the one
@@ -53,7 +59,9 @@ from scenerep.scenarios.catalog import get_scenario
 from scenerep.training.config import TrainConfig
 from scenerep.training.run_folder import CHECKPOINTS
 
-SPEC_SECTIONS = ("name", "description", "grid", "variants", "train", "settings", "evaluate", "resources", "estimate")
+SPEC_SECTIONS = ("name", "description", "grid", "variants", "train", "settings", "evaluate", "dt",
+                 "resources", "estimate")
+DT_KEYS = ("sources", "seeds", "episodes", "steps", "max_attempts")
 
 
 @dataclass(frozen=True)
@@ -79,6 +87,9 @@ class Trial:
     settings: dict[str, Any]
     """The agent's own settings (its config class's fields)."""
     evaluate: EvalSpec
+    offline: dict[str, Any] | None = None
+    """A Decision Transformer trial's data: `sources` (agents whose finished trials of its
+    scenario it may learn from), `episodes` (successful ones to collect), `max_attempts`."""
 
     @property
     def learned(self) -> bool:
@@ -132,8 +143,9 @@ def load_sweep(path: str | Path) -> Sweep:
     grid = spec.get("grid") or {}
     agents = [check_agent(a) for a in _list(grid, "agents", path)]
     if "dt" in agents:
-        raise ValueError(f"{path}: agent 'dt' learns offline from a collected dataset; sweep its source runs, "
-                         "then `scenerep collect` and `scenerep train --agent dt`")
+        raise ValueError(f"{path}: agent 'dt' learns offline from episodes of a trained run: give it a "
+                         f"[dt] section (sources = agents of the grid to collect from), not a place in "
+                         f"[grid] agents")
     scenarios = [get_scenario(s).name for s in _list(grid, "scenarios", path)]
     seeds = [int(s) for s in _list(grid, "seeds", path)]
     variants = [(v.get("name"), dict(v.get("settings") or {})) for v in spec.get("variants") or [{}]]
@@ -163,9 +175,11 @@ def load_sweep(path: str | Path) -> Sweep:
     for key in {*settings, *(k for v in variants for k in v[1])}:
         if key not in known:
             raise ValueError(f"{path}: {key!r} is no agent setting; see `scenerep train --help`")
+    dt = _dt_section(spec, agents, seeds, path)
     for agent in per_agent:
-        if agent not in agents:
-            raise ValueError(f"{path}: [settings.{agent}] names an agent not in [grid] agents {agents}")
+        if agent not in agents and not (agent == "dt" and dt):
+            raise ValueError(f"{path}: [settings.{agent}] names an agent not in [grid] agents {agents}"
+                             + ("" if dt else " (the Decision Transformer's needs a [dt] section)"))
     ev = spec.get("evaluate") or {}
     evaluate = EvalSpec(tuple(ev.get("checkpoints", EvalSpec.checkpoints)), ev.get("split", "test"),
                         int(ev.get("episodes", 50)))
@@ -196,6 +210,24 @@ def load_sweep(path: str | Path) -> Sweep:
                     if trial.learned:
                         trial_configs(trial)  # a bad value fails now, not hours into the sweep
                     trials.append(trial)
+    if dt:
+        fields_ = {f.name for f in dataclasses.fields(config_class("dt"))}
+        own = {**{k: v for k, v in settings.items() if k in fields_}, **per_agent.get("dt", {})}
+        missing = sorted(set(per_agent.get("dt", {})) - fields_)
+        if missing:
+            raise ValueError(f"{path}: [settings.dt] has no field(s) {missing}")
+        for scenario in scenarios:
+            # Its frame skip is its data's (the collector records the source run's), so the
+            # grid's is not a setting of the DT run.
+            base = {k: v for k, v in {**train, **per_scenario.get(scenario, {})}.items() if k != "frame_skip"}
+            for seed in dt["seeds"]:
+                trial = Trial(f"dt_{scenario}_s{seed}", "dt", scenario, seed, None,
+                              {**base, "agent": "dt", "scenario": scenario, "seed": seed,
+                               "steps": dt["steps"]},
+                              own, EvalSpec(("best",), evaluate.split, evaluate.episodes),
+                              {k: dt[k] for k in ("sources", "episodes", "max_attempts")})
+                trial_configs(trial)
+                trials.append(trial)
     resources = spec.get("resources") or {}
     estimate = spec.get("estimate") or {}
     rates = {k: float(v) for k, v in estimate.get("steps_per_s", {}).items()}
@@ -212,6 +244,31 @@ def load_sweep(path: str | Path) -> Sweep:
         raise ValueError(f"{path}: [estimate] scenario_cost must be > 0, got {costs}")
     return Sweep(spec.get("name") or path.stem, path, trials, float(resources.get("cpus_per_trial", 1.0)),
                  float(resources.get("gpus_per_trial", 0.0)), rates, spec, costs)
+
+
+def _dt_section(spec: dict, agents: list[str], seeds: list[int], path: Path) -> dict[str, Any] | None:
+    """The checked [dt] section (None without one): its sources must be learned agents of
+    the grid; seeds default to the grid's first."""
+    section = spec.get("dt")
+    if section is None:
+        return None
+    bad = sorted(set(section) - set(DT_KEYS))
+    if bad:
+        raise ValueError(f"{path}: [dt] has no key(s) {bad}; valid: {', '.join(DT_KEYS)}")
+    sources = section.get("sources")
+    learned = [a for a in agents if a in LEARNED]
+    if not isinstance(sources, list) or not sources or any(s not in learned for s in sources):
+        raise ValueError(f"{path}: [dt] sources must be a non-empty list of learned agents of [grid] agents "
+                         f"({', '.join(learned) or 'none'}), got {sources!r}")
+    out = {"sources": list(sources), "seeds": [int(s) for s in section.get("seeds", seeds[:1])],
+           "episodes": int(section.get("episodes", 500)), "steps": int(section.get("steps", 2500))}
+    out["max_attempts"] = int(section.get("max_attempts", 20 * out["episodes"]))
+    for key in ("episodes", "steps", "max_attempts"):
+        if out[key] < 1:
+            raise ValueError(f"{path}: [dt] {key} must be >= 1, got {out[key]}")
+    if not out["seeds"]:
+        raise ValueError(f"{path}: [dt] seeds must be a non-empty list")
+    return out
 
 
 def trial_configs(trial: Trial) -> tuple[TrainConfig, Any]:
@@ -272,7 +329,13 @@ def run_trial(root: Path, trial: Trial, device: str | None = None, progress: boo
     t0 = time.time()
     record: dict[str, Any] = {"trial": trial.id, "agent": trial.agent, "scenario": trial.scenario,
                               "seed": trial.seed, "variant": trial.variant, "evaluations": {}}
-    if trial.learned:
+    if trial.offline:
+        run = d / "run"
+        record["source"] = _train_dt(root, trial, device, progress)
+        record["steps"] = trained_steps(run)
+        for ckpt in trial.evaluate.checkpoints:
+            record["evaluations"][ckpt] = _evaluate(root, trial, run, ckpt, device)
+    elif trial.learned:
         run = d / "run"
         train, agent_cfg = trial_configs(trial)
         if device is not None:
@@ -288,11 +351,7 @@ def run_trial(root: Path, trial: Trial, device: str | None = None, progress: boo
             record["best_success"] = counters.best_success
             record["steps"] = counters.step
         for ckpt in trial.evaluate.checkpoints:
-            out = eval_dir(root, trial, ckpt)
-            if not (out / "eval.json").exists():
-                evaluate_run(run, ckpt, split=trial.evaluate.split, episodes=trial.evaluate.episodes,
-                             out_dir=out, device=device or "auto", progress=False)
-            record["evaluations"][ckpt] = json.loads((out / "eval.json").read_text())["success_rate"]
+            record["evaluations"][ckpt] = _evaluate(root, trial, run, ckpt, device)
     else:
         out = eval_dir(root, trial, None)
         if not (out / "eval.json").exists():
@@ -307,6 +366,74 @@ def run_trial(root: Path, trial: Trial, device: str | None = None, progress: boo
               flush=True)
     atomic_write(done, lambda f: f.write(json.dumps(record, indent=2).encode()))
     return record
+
+
+def _evaluate(root: Path, trial: Trial, run: Path, checkpoint: str, device: str | None) -> float:
+    """Test success of a trained trial's checkpoint (evaluated once, then read back)."""
+    out = eval_dir(root, trial, checkpoint)
+    if not (out / "eval.json").exists():
+        evaluate_run(run, checkpoint, split=trial.evaluate.split, episodes=trial.evaluate.episodes,
+                     out_dir=out, device=device or "auto", progress=False)
+    return json.loads((out / "eval.json").read_text())["success_rate"]
+
+
+# ---------------------------------------------------------------------- the Decision Transformer
+def dt_source(root: Path, trial: Trial) -> dict[str, Any]:
+    """The finished trial a DT trial learns from: among the sweep folder's finished trials
+    of its scenario by one of its source agents, the checkpoint with the highest test
+    success (ties: a `best` checkpoint, then the lower seed, then the trial id)."""
+    candidates = []
+    for done in sorted((Path(root) / "trials").glob("*/DONE")):
+        rec = json.loads(done.read_text())
+        if rec.get("agent") not in trial.offline["sources"] or rec.get("scenario") != trial.scenario:
+            continue
+        for ckpt, success in rec.get("evaluations", {}).items():
+            if ckpt in CHECKPOINTS:
+                rank = (-float(success), ckpt != "best", int(rec["seed"]), rec["trial"])
+                candidates.append((rank, {"trial": rec["trial"], "checkpoint": ckpt,
+                                          "test_success": float(success)}))
+    if not candidates:
+        raise RuntimeError(f"[{trial.id}] no finished trial of {', '.join(trial.offline['sources'])} on "
+                           f"{trial.scenario} in {root}: the Decision Transformer needs one to collect from")
+    return min(candidates, key=lambda c: c[0])[1]
+
+
+def _train_dt(root: Path, trial: Trial, device: str | None, progress: bool) -> dict[str, Any]:
+    """Collect the DT trial's episodes from its source (chosen once, kept in source.json, so
+    a resumed trial keeps its source when more trials have finished since), then train it
+    offline (both resume where they stopped). Returns the source."""
+    from scenerep.collect import collect_dataset
+    from scenerep.training.offline import train_offline
+
+    d = trial_dir(root, trial)
+    chosen = d / "source.json"
+    if not chosen.exists():
+        source = dt_source(root, trial)
+        atomic_write(chosen, lambda f: f.write(json.dumps(source, indent=2).encode()))
+    source = json.loads(chosen.read_text())
+    data = d / "data.npz"
+    if not data.exists():
+        if progress:
+            print(f"[{trial.id}] collecting {trial.offline['episodes']} successful episodes from "
+                  f"{source['trial']} ({source['checkpoint']}: {source['test_success']:.0%} at test)",
+                  flush=True)
+        dataset = collect_dataset(Path(root) / "trials" / source["trial"] / "run", trial.offline["episodes"],
+                                  out=data, max_attempts=trial.offline["max_attempts"],
+                                  checkpoint=source["checkpoint"], device=device or "auto", progress=False,
+                                  resume=True)
+        if len(dataset) == 0:
+            data.unlink()
+            raise RuntimeError(f"[{trial.id}] {source['trial']} succeeded in none of "
+                               f"{trial.offline['max_attempts']} collected episodes: nothing for the "
+                               f"Decision Transformer to learn from")
+    train, cfg = trial_configs(trial)
+    if device is not None:
+        train.device = device
+    run = d / "run"
+    if trained_steps(run) < train.steps:
+        resume = (run / "checkpoints" / "last").exists() or (run / "checkpoints" / "last.old").exists()
+        train_offline(train, cfg, run, dataset=data, resume=resume, progress=progress)
+    return source
 
 
 # ---------------------------------------------------------------------- planning
@@ -326,15 +453,23 @@ def trial_rate(rates: Mapping[str, float], trial: Trial,
 
 def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[float, dict[str, float]]:
     """CPU-hours still to train, from each agent's steps/s: measured in this sweep's own
-    trials (median of the later half of their progress.csv `steps_per_s`), else the
-    spec's [estimate]."""
+    trials (median of the later half of their progress.csv `steps_per_s`; a DT trial's,
+    its updates over the whole trial's wall), else the spec's [estimate]."""
     import csv
     import statistics
 
     measured: dict[str, list[float]] = {}
     for t in sweep.trials:
         p = trial_dir(root, t) / "run" / "progress.csv"
-        if p.exists():
+        if t.offline:
+            # its updates are the quick part: a finished trial's steps over its whole wall
+            # (collecting its episodes, training, testing) is its rate
+            done = trial_dir(root, t) / "DONE"
+            if done.exists():
+                rec = json.loads(done.read_text())
+                if rec.get("steps") and rec.get("wall_s"):
+                    measured.setdefault(rate_key(t), []).append(rec["steps"] / rec["wall_s"])
+        elif p.exists():
             with open(p, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if r.get("steps_per_s")]
             # the later half of a run's rows: past its warm-up, which runs at the simulator's
@@ -373,6 +508,8 @@ def plan(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> str:
 def _tune_trial(config: dict[str, Any]) -> dict[str, Any]:
     """A Ray Tune function trainable: one trial of the grid."""
     trial = Trial.from_dict(json.loads(config["trial"]))
+    if os.path.isdir(config.get("cwd") or ""):
+        os.chdir(config["cwd"])  # Ray starts a trial in its own folder: record paths as the CLI would
     record = run_trial(Path(config["root"]), trial, device=config.get("device"))
     return {"best_success": record.get("best_success", float("nan")),
             **{f"test_success_{k}": v for k, v in record["evaluations"].items()}}
@@ -390,36 +527,46 @@ def run_sweep(sweep: Sweep, root: Path, trials: Sequence[Trial], *, address: str
     for t in trials:
         if t not in pending:
             print(f"[{t.id}] done already: skipped", flush=True)
-    if pending:
-        os.environ.setdefault("RAY_DEDUP_LOGS", "0")  # every trial's progress lines, not "repeated 4x"
-        # Ray raises its workers' niceness by 15: beside other work on the machine (a plain
-        # `scenerep train`), trials got 7% of a core. A local Ray's trials run at the sweep's
-        # own niceness instead (`nice scenerep sweep ...` still applies); a cluster's is set
-        # where `ray start` runs.
-        os.environ.setdefault("RAY_worker_niceness", "0")
-        import ray
-        from ray import tune
-
-        if not ray.is_initialized():
-            ray.init(address=address, include_dashboard=False, log_to_driver=True)
-        gpus = sweep.gpus_per_trial if device == "cuda" else 0.0
-        if device == "cuda" and not gpus:
-            gpus = 1.0
-        trainable = tune.with_resources(_tune_trial, {"cpu": sweep.cpus_per_trial, "gpu": gpus})
-        tuner = tune.Tuner(
-            trainable,
-            param_space={"trial": tune.grid_search([json.dumps(t.to_dict()) for t in pending]), "root": str(root.resolve()),
-                         "device": device},
-            tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or 0),
-            run_config=tune.RunConfig(name=f"{sweep.name}_{time.strftime('%Y%m%d-%H%M%S')}",
-                                      storage_path=str((root / "ray").resolve()), verbose=0,
-                                      failure_config=tune.FailureConfig(max_failures=0)),
-        )
-        results = tuner.fit()
-        errors = [r.error for r in results if r.error is not None]
-        if errors:
-            raise RuntimeError(f"{len(errors)} trial(s) failed; first: {errors[0]}")
+    # The Decision Transformer's trials learn from the others' finished runs: they go second.
+    # A stopped first phase (Ctrl-C) stops there: done_records names its unfinished trials.
+    for phase in ([t for t in pending if not t.offline], [t for t in pending if t.offline]):
+        if phase:
+            _fit(sweep, root, phase, address, max_concurrent, device)
+            done_records(root, phase)
     return done_records(root, trials)
+
+
+def _fit(sweep: Sweep, root: Path, pending: Sequence[Trial], address: str | None, max_concurrent: int | None,
+         device: str | None) -> None:
+    """Run `pending` as one Ray Tune grid; an error if any trial failed."""
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")  # every trial's progress lines, not "repeated 4x"
+    # Ray raises its workers' niceness by 15: beside other work on the machine (a plain
+    # `scenerep train`), trials got 7% of a core. A local Ray's trials run at the sweep's
+    # own niceness instead (`nice scenerep sweep ...` still applies); a cluster's is set
+    # where `ray start` runs.
+    os.environ.setdefault("RAY_worker_niceness", "0")
+    import ray
+    from ray import tune
+
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=True)
+    gpus = sweep.gpus_per_trial if device == "cuda" else 0.0
+    if device == "cuda" and not gpus:
+        gpus = 1.0
+    trainable = tune.with_resources(_tune_trial, {"cpu": sweep.cpus_per_trial, "gpu": gpus})
+    tuner = tune.Tuner(
+        trainable,
+        param_space={"trial": tune.grid_search([json.dumps(t.to_dict()) for t in pending]), "root": str(root.resolve()),
+                     "device": device, "cwd": os.getcwd()},
+        tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or 0),
+        run_config=tune.RunConfig(name=f"{sweep.name}_{time.strftime('%Y%m%d-%H%M%S')}",
+                                  storage_path=str((root / "ray").resolve()), verbose=0,
+                                  failure_config=tune.FailureConfig(max_failures=0)),
+    )
+    results = tuner.fit()
+    errors = [r.error for r in results if r.error is not None]
+    if errors:
+        raise RuntimeError(f"{len(errors)} trial(s) failed; first: {errors[0]}")
 
 
 def done_records(root: Path, trials: Sequence[Trial]) -> list[dict[str, Any]]:

@@ -345,6 +345,15 @@ def _name_methods(found: Found) -> None:
 TRAINED_SHARE = 0.99
 
 
+def trained_to(run: RunInfo, steps: float) -> bool:
+    """Whether `run` trained its planned `steps`: its last progress row is within
+    `TRAINED_SHARE` of them, or within one logging interval (a DT's 2 500 updates logged
+    every 200 end on a row at 2 400)."""
+    logged = sorted(x for x in run.progress.get("step", []) if not math.isnan(x))
+    interval = logged[-1] - logged[-2] if len(logged) >= 2 else 0.0  # progress.csv's row spacing
+    return run.steps >= TRAINED_SHARE * steps or run.steps + interval > steps
+
+
 @dataclass
 class PlannedCell:
     """One planned cell of a sweep (agent, variant, scenario) and how far its seeds are."""
@@ -453,7 +462,7 @@ def plan_cells(found: Found, sweep: Sweep) -> list[PlannedCell]:
 
         matches = [run for run in found.runs if run.scenario == trial.scenario and run.backend == backend
                    and run.seed == trial.seed and trains_it(run)]
-        trained = [run for run in matches if run.steps >= TRAINED_SHARE * cell.steps]
+        trained = [run for run in matches if trained_to(run, cell.steps)]
         evaluated = [run for run in trained if _evaluated(run, trial)]
         if any(run.weights for run in evaluated):
             cell.done.append(trial.seed)
@@ -736,9 +745,7 @@ class _Report:
             steps = run.settings.get("steps")
             if isinstance(steps, (int, float)) and not isinstance(steps, bool) and steps > 0:
                 planned = steps if planned is None else max(planned, steps)
-                logged = sorted(x for x in run.progress.get("step", []) if not math.isnan(x))
-                interval = logged[-1] - logged[-2] if len(logged) >= 2 else 0.0  # progress.csv's row spacing
-                if run.steps < TRAINED_SHARE * steps and run.steps + interval <= steps:
+                if not trained_to(run, steps):
                     short.append(run)  # short by more than its last row's logging interval
         return short, planned
 
