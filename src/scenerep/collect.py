@@ -81,6 +81,7 @@ def collect_dataset(
     policy_fn: Callable[[dict[str, np.ndarray]], np.ndarray] | None = None,
     resume: bool = False,
     save_every: int = 20,
+    label: str = "collect",
 ) -> EpisodeDataset:
     """Successful episodes of a trained run's stochastic policy, saved to `out` (unless None).
 
@@ -95,7 +96,8 @@ def collect_dataset(
     Long collections are resumable: every `save_every` episodes the episodes so far go to
     `<out>.partial.npz` (atomically); `resume=True` continues from there. The policy's
     random actions are seeded by the episode index, so a resumed collection keeps exactly
-    the episodes an uninterrupted one would.
+    the episodes an uninterrupted one would. `label` starts its progress lines (a sweep
+    trial's id).
     """
     run = Path(run)
     if checkpoint not in CHECKPOINTS:
@@ -182,7 +184,7 @@ def collect_dataset(
             if bar is not None:
                 bar.set_postfix(attempts=attempts, success=f"{len(kept) / attempts:.2f}")
             elif progress and attempts % 10 == 0:
-                print(f"collect: {attempts} episodes, {len(kept)}/{episodes_wanted} kept", flush=True)
+                print(f"{label}: {attempts} episodes, {len(kept)}/{episodes_wanted} kept", flush=True)
             if partial is not None and attempts % save_every == 0:
                 EpisodeDataset.from_episodes(kept, meta(), obs_space).save(partial)
     finally:

@@ -419,8 +419,8 @@ def _train_dt(root: Path, trial: Trial, device: str | None, progress: bool) -> d
                   flush=True)
         dataset = collect_dataset(Path(root) / "trials" / source["trial"] / "run", trial.offline["episodes"],
                                   out=data, max_attempts=trial.offline["max_attempts"],
-                                  checkpoint=source["checkpoint"], device=device or "auto", progress=False,
-                                  resume=True)
+                                  checkpoint=source["checkpoint"], device=device or "auto", progress=progress,
+                                  resume=True, label=f"[{trial.id}] collect")
         if len(dataset) == 0:
             data.unlink()
             raise RuntimeError(f"[{trial.id}] {source['trial']} succeeded in none of "
