@@ -25,6 +25,7 @@ from scenerep.sweep import (
     plan,
     select,
     trial_dir,
+    trial_status,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -330,7 +331,9 @@ def test_dt_trials_learn_from_the_best_finished_source_run(tmp_path, monkeypatch
     with pytest.raises(RuntimeError, match="no finished trial of mst on overtake"):
         dt_source(root, dt)
     run_trial(root, src, device="cpu", progress=False)
+    assert trial_status(root, dt) == "new"
     record = run_trial(root, dt, device="cpu", progress=False)
+    assert trial_status(root, dt) == "done"
     best = max(("best", "last"), key=lambda c: (json.loads((trial_dir(root, src) / "DONE").read_text())
                                                 ["evaluations"][c], c == "best"))
     assert record["source"]["trial"] == "mst_overtake_s0" and record["source"]["checkpoint"] == best
@@ -346,6 +349,7 @@ def test_dt_trials_learn_from_the_best_finished_source_run(tmp_path, monkeypatch
     assert json.loads((d / "eval_test_best" / "eval.json").read_text())["agent"] == "dt"
     mtimes = [p.stat().st_mtime_ns for p in (d / "data.npz", d / "run" / "policy.pt")]
     (d / "DONE").unlink()  # a trial stopped after its work: nothing is collected or trained again
+    assert trial_status(root, dt) == "partial (20 steps)"
     assert run_trial(root, dt, device="cpu", progress=False)["source"] == record["source"]
     assert [p.stat().st_mtime_ns for p in (d / "data.npz", d / "run" / "policy.pt")] == mtimes
 
@@ -371,3 +375,6 @@ def test_the_dt_source_is_the_best_testing_checkpoint(tmp_path):
     done("scenerep_overtake_s1", "scenerep", 1, best=0.7, last=0.8)  # a tie: best checkpoints first, then seed
     done("scenerep_overtake_s0", "scenerep", 0, best=0.5, last=0.8)
     assert dt_source(tmp_path, dt[0])["trial"] == "mst_overtake_s1"
+    (tmp_path / "trials" / "dt_overtake_s0").mkdir()
+    (tmp_path / "trials" / "dt_overtake_s0" / "source.json").write_text("{}")
+    assert trial_status(tmp_path, dt[0]) == "collecting"  # its source chosen, nothing trained yet

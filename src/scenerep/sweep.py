@@ -310,11 +310,13 @@ def trained_steps(run: Path) -> int:
 
 
 def trial_status(root: Path, trial: Trial) -> str:
-    """done, partial (N steps) or new."""
+    """done, partial (N steps), collecting (a DT trial gathering its episodes) or new."""
     d = trial_dir(root, trial)
     if (d / "DONE").exists():
         return "done"
     steps = trained_steps(d / "run") if trial.learned else 0
+    if not steps and trial.offline and (d / "source.json").exists():
+        return "collecting"
     return f"partial ({steps} steps)" if steps else "new"
 
 
