@@ -378,3 +378,32 @@ def test_the_dt_source_is_the_best_testing_checkpoint(tmp_path):
     (tmp_path / "trials" / "dt_overtake_s0").mkdir()
     (tmp_path / "trials" / "dt_overtake_s0" / "source.json").write_text("{}")
     assert trial_status(tmp_path, dt[0]) == "collecting"  # its source chosen, nothing trained yet
+
+
+def test_dt_trials_go_after_the_grids_and_not_after_a_stopped_first_phase(tmp_path, monkeypatch):
+    """run_sweep fits the grid's trials first and the DT trials second; when the first phase
+    stops short (Ctrl-C: Ray returns without an error) the DT trials do not start."""
+    import scenerep.sweep as sweep_mod
+
+    spec = tmp_path / "dt.toml"
+    spec.write_text(DT_SPEC)
+    sweep = load_sweep(spec)
+    phases: list[list[str]] = []
+
+    def fit(sweep_, root, pending, *args):  # stands in for Ray Tune: finishes all but `skip`
+        phases.append([t.id for t in pending])
+        for t in pending:
+            if t.id not in skip:
+                trial_dir(root, t).mkdir(parents=True, exist_ok=True)
+                (trial_dir(root, t) / "DONE").write_text(json.dumps({"trial": t.id}))
+
+    monkeypatch.setattr(sweep_mod, "_fit", fit)
+    skip = {"rdm_overtake"}
+    with pytest.raises(RuntimeError, match=r"1 trial\(s\) unfinished \(rdm_overtake\)"):
+        sweep_mod.run_sweep(sweep, tmp_path / "a", sweep.trials)
+    assert phases == [["mst_overtake_s0", "rdm_overtake"]]
+    skip = set()
+    phases.clear()
+    records = sweep_mod.run_sweep(sweep, tmp_path / "a", sweep.trials)
+    assert phases == [["rdm_overtake"], ["dt_overtake_s0"]]  # the finished one is not fitted again
+    assert [r["trial"] for r in records] == ["mst_overtake_s0", "rdm_overtake", "dt_overtake_s0"]
