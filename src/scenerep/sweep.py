@@ -57,7 +57,7 @@ from scenerep.registry import (
 )
 from scenerep.scenarios.catalog import get_scenario
 from scenerep.training.config import TrainConfig
-from scenerep.training.run_folder import CHECKPOINTS
+from scenerep.training.run_folder import CHECKPOINTS, has_last_checkpoint
 
 SPEC_SECTIONS = ("name", "description", "grid", "variants", "train", "settings", "evaluate", "dt",
                  "resources", "estimate")
@@ -289,8 +289,9 @@ def select(trials: Sequence[Trial], only: Iterable[str]) -> list[Trial]:
 
 
 # ---------------------------------------------------------------------- trial folders
-def trial_dir(root: Path, trial: Trial) -> Path:
-    return Path(root) / "trials" / trial.id
+def trial_dir(root: Path, trial: Trial | str) -> Path:
+    """A trial's folder in sweep folder `root` (`trial`: the trial, or its id)."""
+    return Path(root) / "trials" / (trial if isinstance(trial, str) else trial.id)
 
 
 def eval_dir(root: Path, trial: Trial, checkpoint: str | None) -> Path:
@@ -348,8 +349,8 @@ def run_trial(root: Path, trial: Trial, device: str | None = None, progress: boo
             if progress:
                 print(f"[{trial.id}] {'resuming at step ' + str(resumed_from) if resumed_from else 'starting'}"
                       f" ({train.steps} steps)", flush=True)
-            resume = (run / "checkpoints" / "last").exists() or (run / "checkpoints" / "last.old").exists()
-            counters = make_trainer(train, agent_cfg, run, resume=resume, progress=progress, label=trial.id).train()
+            counters = make_trainer(train, agent_cfg, run, resume=has_last_checkpoint(run / "checkpoints"),
+                                    progress=progress, label=trial.id).train()
             record["best_success"] = counters.best_success
             record["steps"] = counters.step
         for ckpt in trial.evaluate.checkpoints:
@@ -419,7 +420,7 @@ def _train_dt(root: Path, trial: Trial, device: str | None, progress: bool) -> d
             print(f"[{trial.id}] collecting {trial.offline['episodes']} successful episodes from "
                   f"{source['trial']} ({source['checkpoint']}: {source['test_success']:.0%} at test)",
                   flush=True)
-        dataset = collect_dataset(Path(root) / "trials" / source["trial"] / "run", trial.offline["episodes"],
+        dataset = collect_dataset(trial_dir(root, source["trial"]) / "run", trial.offline["episodes"],
                                   out=data, max_attempts=trial.offline["max_attempts"],
                                   checkpoint=source["checkpoint"], device=device or "auto", progress=progress,
                                   resume=True, label=f"[{trial.id}] collect")
@@ -433,8 +434,8 @@ def _train_dt(root: Path, trial: Trial, device: str | None, progress: bool) -> d
         train.device = device
     run = d / "run"
     if trained_steps(run) < train.steps:
-        resume = (run / "checkpoints" / "last").exists() or (run / "checkpoints" / "last.old").exists()
-        train_offline(train, cfg, run, dataset=data, resume=resume, progress=progress)
+        train_offline(train, cfg, run, dataset=data, resume=has_last_checkpoint(run / "checkpoints"),
+                      progress=progress)
     return source
 
 

@@ -32,7 +32,7 @@ from scenerep.training.checkpoint import load_checkpoint, save_checkpoint
 def check_run_folder(out: Path, resume: bool) -> None:
     """A fresh run needs a folder without a run in it; `--resume` needs one with a checkpoint."""
     ckpt_dir = Path(out) / "checkpoints"
-    has_last = (ckpt_dir / "last").exists() or (ckpt_dir / "last.old").exists()
+    has_last = has_last_checkpoint(ckpt_dir)
     if resume and not has_last:
         raise ValueError(f"--resume: no checkpoint in {ckpt_dir}; start without --resume")
     if not resume and has_last:
@@ -109,6 +109,12 @@ def resumed_config(out: Path, config: dict[str, Any], step: int) -> dict[str, An
     if "git_commit" in old:
         config = {**config, "git_commit": old["git_commit"]}
     return {**config, "resumes": [*resumes, {"step": step, "git_commit": git_commit()}]}
+
+
+def has_last_checkpoint(ckpt_dir: Path) -> bool:
+    """Whether a run's checkpoints folder holds a last checkpoint to resume from (`last`, or
+    `last.old` left by a kill between the two renames)."""
+    return (ckpt_dir / "last").exists() or (ckpt_dir / "last.old").exists()
 
 
 def last_checkpoint_dir(ckpt_dir: Path) -> Path:
