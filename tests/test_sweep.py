@@ -313,6 +313,7 @@ def test_dt_trials_learn_from_the_best_finished_source_run(tmp_path, monkeypatch
     """A [dt] section adds one trial per scenario (and DT seed), after the grid's: it collects
     from the best-testing finished source trial, trains offline and is tested once; a second
     run of it does nothing again."""
+    from scenerep.data.episodes import EpisodeDataset
     from scenerep.runs import load_agent
     from scenerep.sweep import run_trial
 
@@ -350,8 +351,15 @@ def test_dt_trials_learn_from_the_best_finished_source_run(tmp_path, monkeypatch
     mtimes = [p.stat().st_mtime_ns for p in (d / "data.npz", d / "run" / "policy.pt")]
     (d / "DONE").unlink()  # a trial stopped after its work: nothing is collected or trained again
     assert trial_status(root, dt) == "partial (20 steps)"
-    assert run_trial(root, dt, device="cpu", progress=False)["source"] == record["source"]
+    again = run_trial(root, dt, device="cpu", progress=False)
+    assert again["source"] == record["source"]
     assert [p.stat().st_mtime_ns for p in (d / "data.npz", d / "run" / "policy.pt")] == mtimes
+    # its wall is the work of every sitting (collecting, training, testing), not this sitting's
+    collected = EpisodeDataset.load(d / "data.npz").meta["wall_s"]
+    tested = json.loads((d / "eval_test_best" / "eval.json").read_text())["wall_s"]
+    assert collected > 0 and tested > 0
+    assert record["wall_s"] > collected + tested
+    assert again["wall_s"] == record["wall_s"] > again["sitting_wall_s"]
 
 
 def test_the_dt_source_is_the_best_testing_checkpoint(tmp_path):

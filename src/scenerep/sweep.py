@@ -299,15 +299,42 @@ def eval_dir(root: Path, trial: Trial, checkpoint: str | None) -> Path:
     return trial_dir(root, trial) / name
 
 
-def trained_steps(run: Path) -> int:
-    """Agent steps of a run folder's last checkpoint (0 when it has none)."""
+def _last_counters(run: Path) -> dict[str, Any]:
+    """The counters of a run folder's last checkpoint (empty when it has none)."""
     from scenerep.training.checkpoint import load_checkpoint
     from scenerep.training.run_folder import last_checkpoint_dir
 
     d = last_checkpoint_dir(run / "checkpoints")
     if not (d / "agent.pt").exists():
-        return 0
-    return int(load_checkpoint(d / "agent.pt").meta["counters"]["step"])
+        return {}
+    return dict(load_checkpoint(d / "agent.pt").meta["counters"])
+
+
+def trained_steps(run: Path) -> int:
+    """Agent steps of a run folder's last checkpoint (0 when it has none)."""
+    return int(_last_counters(run).get("step", 0))
+
+
+def trial_wall_s(root: Path, trial: Trial) -> float:
+    """Seconds a trial has worked over all its sittings: its training (the last
+    checkpoint's running wall, which a resumed run carries on), a DT trial's collection
+    (its dataset's running wall) and its test evaluations. A sitting's own clock would
+    count only the last sitting of a resumed trial."""
+    d = trial_dir(root, trial)
+    wall = float(_last_counters(d / "run").get("wall_s", 0.0))
+    if trial.offline and (d / "data.npz").exists():
+        from scenerep.data.episodes import EpisodeDataset
+
+        wall += float(EpisodeDataset.load(d / "data.npz").meta.get("wall_s", 0.0))
+    if not trial.learned:
+        return wall + _eval_wall_s(eval_dir(root, trial, None))
+    return wall + sum(_eval_wall_s(eval_dir(root, trial, c)) for c in trial.evaluate.checkpoints)
+
+
+def _eval_wall_s(out: Path) -> float:
+    """An evaluation folder's episodes' wall seconds (0 before it has run)."""
+    p = out / "eval.json"
+    return float(json.loads(p.read_text()).get("wall_s", 0.0)) if p.exists() else 0.0
 
 
 def trial_status(root: Path, trial: Trial) -> str:
@@ -363,7 +390,8 @@ def run_trial(root: Path, trial: Trial, device: str | None = None, progress: boo
                                 frame_skip=int(trial.train.get("frame_skip", 1)),
                                 backend_kwargs=trial.train.get("backend_kwargs"), progress=False)
         record["evaluations"]["rule_based"] = json.loads((out / "eval.json").read_text())["success_rate"]
-    record["wall_s"] = time.time() - t0
+    record["sitting_wall_s"] = time.time() - t0
+    record["wall_s"] = trial_wall_s(root, trial)
     if progress:
         print(f"[{trial.id}] done: test success " + ", ".join(f"{k} {v:.2f}" for k, v in record["evaluations"].items()),
               flush=True)
@@ -466,7 +494,7 @@ def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[f
         p = trial_dir(root, t) / "run" / "progress.csv"
         if t.offline:
             # its updates are the quick part: a finished trial's steps over its whole wall
-            # (collecting its episodes, training, testing) is its rate
+            # (collecting its episodes, training, testing, over all its sittings) is its rate
             done = trial_dir(root, t) / "DONE"
             if done.exists():
                 rec = json.loads(done.read_text())
