@@ -8,6 +8,7 @@ import csv
 import json
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -23,6 +24,7 @@ from scenerep.sweep import (
     export_trials,
     load_sweep,
     plan,
+    run_rate,
     select,
     trial_dir,
     trial_status,
@@ -140,6 +142,28 @@ def test_a_scenario_can_cost_more_per_step(tmp_path):
         spec.write_text(head + f"[estimate]\nscenario_cost={bad}\n")
         with pytest.raises(ValueError, match=match):
             load_sweep(spec)
+
+
+def test_a_runs_rate_is_its_steps_over_its_wall_not_its_rows_median(tmp_path):
+    """PPO logs fast rollout rows and slow update rows: over the later half of its rows the
+    rate is their steps over their wall (here 10 steps/s), not their median row (100). The
+    warm-up half does not count; a log without wall_s falls back to the median."""
+    rows, step, wall = ["step,steps_per_s,wall_s"], 0, 0.0
+    for _ in range(3):  # the warm-up: the simulator's speed
+        step, wall = step + 200, wall + 0.4
+        rows.append(f"{step},500,{wall}")
+    for i in range(9):  # then 600 steps a minute: two rollout rows of 2 s, an update row of 56 s
+        seconds = 56.0 if i % 3 == 2 else 2.0
+        step, wall = step + 200, wall + seconds
+        rows.append(f"{step},{200 / seconds},{wall}")
+    (tmp_path / "progress.csv").write_text("\n".join(rows) + "\n")
+    later = rows[1 + (len(rows) - 1) // 2:]
+    assert statistics.median(float(r.split(",")[1]) for r in later) == 100
+    assert run_rate(tmp_path / "progress.csv") == pytest.approx(10)
+    (tmp_path / "progress.csv").write_text("step,steps_per_s\n1800,4\n3600,6\n5400,8\n")
+    assert run_rate(tmp_path / "progress.csv") == 7  # no wall_s: the median of the later half
+    (tmp_path / "progress.csv").write_text("step,steps_per_s,wall_s\n")
+    assert run_rate(tmp_path / "progress.csv") is None
 
 
 def test_a_stopped_sweep_names_its_unfinished_trials(tmp_path):

@@ -482,11 +482,32 @@ def trial_rate(rates: Mapping[str, float], trial: Trial,
     return rate / (scenario_cost or {}).get(trial.scenario, 1.0) if rate else None
 
 
+def run_rate(progress_csv: Path) -> float | None:
+    """A run's training steps/s over the later half of its progress.csv rows (past its
+    warm-up, which runs at the simulator's speed): their steps over their wall, from the
+    row before them. Not the rows' own `steps_per_s`: PPO's alternate between fast
+    rollouts and slow updates, so their median is about 3 times its real rate. Falls back
+    to that median for a log without `wall_s`; None for one without rows."""
+    import csv
+    import statistics
+
+    with open(progress_csv, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("steps_per_s")]
+    h = len(rows) // 2
+    if not rows:
+        return None
+    if h > 0 and rows[h - 1].get("wall_s") and rows[-1].get("wall_s"):
+        start, last = rows[h - 1], rows[-1]
+        seconds = float(last["wall_s"]) - float(start["wall_s"])
+        if seconds > 0:
+            return (int(last["step"]) - int(start["step"])) / seconds
+    return statistics.median(float(r["steps_per_s"]) for r in rows[h:])
+
+
 def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[float, dict[str, float]]:
     """CPU-hours still to train, from each agent's steps/s: measured in this sweep's own
-    trials (median of the later half of their progress.csv `steps_per_s`; a DT trial's,
-    its updates over the whole trial's wall), else the spec's [estimate]."""
-    import csv
+    trials (the median over trials of `run_rate`; a DT trial's, its updates over the whole
+    trial's wall), else the spec's [estimate]."""
     import statistics
 
     measured: dict[str, list[float]] = {}
@@ -500,14 +521,9 @@ def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[f
                 rec = json.loads(done.read_text())
                 if rec.get("steps") and rec.get("wall_s"):
                     measured.setdefault(rate_key(t), []).append(rec["steps"] / rec["wall_s"])
-        elif p.exists():
-            with open(p, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if r.get("steps_per_s")]
-            # the later half of a run's rows: past its warm-up, which runs at the simulator's
-            # speed; times its scenario's cost, the rate on the scenario the others are given for
-            cost = sweep.scenario_cost.get(t.scenario, 1.0)
-            measured.setdefault(rate_key(t), []).extend(float(r["steps_per_s"]) * cost
-                                                        for r in rows[len(rows) // 2:])
+        elif p.exists() and (rate := run_rate(p)):
+            # times its scenario's cost: the rate on the scenario the others are given for
+            measured.setdefault(rate_key(t), []).append(rate * sweep.scenario_cost.get(t.scenario, 1.0))
     rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in measured.items() if v}}
     hours = 0.0
     for t in trials:
