@@ -493,9 +493,9 @@ def run_rate(progress_csv: Path) -> float | None:
 
     with open(progress_csv, newline="") as f:
         rows = [r for r in csv.DictReader(f) if r.get("steps_per_s")]
-    h = len(rows) // 2
     if not rows:
         return None
+    h = len(rows) // 2
     if h > 0 and rows[h - 1].get("wall_s") and rows[-1].get("wall_s"):
         start, last = rows[h - 1], rows[-1]
         seconds = float(last["wall_s"]) - float(start["wall_s"])
