@@ -56,8 +56,9 @@ from scenerep.registry import (
     make_trainer,
 )
 from scenerep.scenarios.catalog import get_scenario
+from scenerep.training.checkpoint import Checkpoint, load_checkpoint
 from scenerep.training.config import TrainConfig
-from scenerep.training.run_folder import CHECKPOINTS, has_last_checkpoint
+from scenerep.training.run_folder import CHECKPOINTS, has_last_checkpoint, last_checkpoint_dir
 
 SPEC_SECTIONS = ("name", "description", "grid", "variants", "train", "settings", "evaluate", "dt",
                  "resources", "estimate")
@@ -299,33 +300,29 @@ def eval_dir(root: Path, trial: Trial, checkpoint: str | None) -> Path:
     return trial_dir(root, trial) / name
 
 
-def _last_counters(run: Path) -> dict[str, Any]:
-    """The counters of a run folder's last checkpoint (empty when it has none)."""
-    from scenerep.training.checkpoint import load_checkpoint
-    from scenerep.training.run_folder import last_checkpoint_dir
-
+def _last_checkpoint(run: Path) -> Checkpoint | None:
+    """A run folder's last checkpoint (None when it has none)."""
     d = last_checkpoint_dir(run / "checkpoints")
-    if not (d / "agent.pt").exists():
-        return {}
-    return dict(load_checkpoint(d / "agent.pt").meta["counters"])
+    return load_checkpoint(d / "agent.pt") if (d / "agent.pt").exists() else None
 
 
 def trained_steps(run: Path) -> int:
     """Agent steps of a run folder's last checkpoint (0 when it has none)."""
-    return int(_last_counters(run).get("step", 0))
+    ck = _last_checkpoint(run)
+    return int(ck.meta["counters"]["step"]) if ck else 0
 
 
 def trial_wall_s(root: Path, trial: Trial) -> float:
     """Seconds a trial has worked over all its sittings: its training (the last
     checkpoint's running wall, which a resumed run carries on), a DT trial's collection
-    (its dataset's running wall) and its test evaluations. A sitting's own clock would
-    count only the last sitting of a resumed trial."""
-    d = trial_dir(root, trial)
-    wall = float(_last_counters(d / "run").get("wall_s", 0.0))
-    if trial.offline and (d / "data.npz").exists():
-        from scenerep.data.episodes import EpisodeDataset
-
-        wall += float(EpisodeDataset.load(d / "data.npz").meta.get("wall_s", 0.0))
+    (its dataset's running wall, as the checkpoint's config records it) and its test
+    evaluations. A sitting's own clock would count only the last sitting of a resumed trial."""
+    ck = _last_checkpoint(trial_dir(root, trial) / "run")
+    wall = 0.0
+    if ck:
+        wall += float(ck.meta["counters"].get("wall_s", 0.0))
+        if trial.offline:
+            wall += float(ck.config["dataset"]["meta"].get("wall_s", 0.0))
     if not trial.learned:
         return wall + _eval_wall_s(eval_dir(root, trial, None))
     return wall + sum(_eval_wall_s(eval_dir(root, trial, c)) for c in trial.evaluate.checkpoints)
