@@ -14,7 +14,14 @@ from scenerep.collect import record_episode
 from scenerep.data.episodes import EpisodeDataset
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.evaluation import evaluate
-from scenerep.registry import IMAGE_AGENTS, PRESET_DEFAULTS, PRESETS, build_agent, default_config, make_trainer
+from scenerep.registry import (
+    IMAGE_AGENTS,
+    PRESET_DEFAULTS,
+    PRESETS,
+    build_agent,
+    default_config,
+    make_trainer,
+)
 from scenerep.runs import RunPolicy
 from scenerep.scene.raster import RasterConfig
 from scenerep.training.config import TrainConfig

@@ -15,9 +15,9 @@ from scenerep.cli import main
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.registry import PRESETS, make_trainer
 from scenerep.runs import load_agent
+from scenerep.training import trainer as trainer_module
 from scenerep.training.checkpoint import CheckpointError
 from scenerep.training.config import TrainConfig
-from scenerep.training import trainer as trainer_module
 from scenerep.training.trainer import EPISODES_PER_SEED, obs_digest
 
 TINY = dict(warmup_steps=40, batch_size=8, buffer_size=600)

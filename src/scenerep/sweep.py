@@ -58,7 +58,7 @@ from scenerep.registry import (
 from scenerep.scenarios.catalog import get_scenario
 from scenerep.training.checkpoint import Checkpoint, load_checkpoint
 from scenerep.training.config import TrainConfig
-from scenerep.training.run_folder import CHECKPOINTS, has_last_checkpoint, last_checkpoint_dir
+from scenerep.training.run_folder import CHECKPOINTS, has_last_checkpoint, last_checkpoint_dir, rows_rate
 
 SPEC_SECTIONS = ("name", "description", "grid", "variants", "train", "settings", "evaluate", "dt",
                  "resources", "estimate")
@@ -493,11 +493,8 @@ def run_rate(progress_csv: Path) -> float | None:
     if not rows:
         return None
     h = len(rows) // 2
-    if h > 0 and rows[h - 1].get("wall_s") and rows[-1].get("wall_s"):
-        start, last = rows[h - 1], rows[-1]
-        seconds = float(last["wall_s"]) - float(start["wall_s"])
-        if seconds > 0:
-            return (int(last["step"]) - int(start["step"])) / seconds
+    if h > 0 and (rate := rows_rate(rows[h - 1:])):
+        return rate
     return statistics.median(float(r["steps_per_s"]) for r in rows[h:])
 
 

@@ -26,6 +26,7 @@ from scenerep.bench.learner import check_device
 from scenerep.envs.scenario_env import ScenarioEnv
 from scenerep.registry import LEARNED, default_config, make_trainer
 from scenerep.training.config import TrainConfig
+from scenerep.training.run_folder import rows_rate
 
 
 def _env_alone(scenario: str, frame_skip: int, steps: int, seed: int) -> float:
@@ -58,9 +59,9 @@ def _ours(agent: str, scenario: str, frame_skip: int, steps: int, warmup: int, b
                           compile=compile and agent != "ppo")
         make_trainer(cfg, default_config(agent, **settings), run, progress=False).train()
         with open(run / "progress.csv", newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) > warmup + log_every]
-    # steps/s per row is over the row's window: weight by window length (all equal)
-    return float(np.mean([float(r["steps_per_s"]) for r in rows])) if rows else float("nan")
+            # timed from the end of the first window after the warm-up (it holds the first update)
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) >= warmup + log_every]
+    return rows_rate(rows) or float("nan")
 
 
 def _sb3(scenario: str, frame_skip: int, steps: int, warmup: int, batch_size: int, seed: int,

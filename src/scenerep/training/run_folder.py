@@ -198,6 +198,17 @@ def checkpoint_record(which: str, counters: Mapping[str, Any]) -> dict[str, Any]
     return {"which": which, **{k: counters[k] for k in ("step", "episodes", "best_success") if k in counters}}
 
 
+def rows_rate(rows: Sequence[Mapping[str, str]]) -> float | None:
+    """Steps/s from the first of these progress.csv rows to the last: their steps over their
+    `wall_s` (a run's running wall, carried on over resumes). Not the mean or median of the
+    rows' own `steps_per_s`: PPO's rows alternate between fast rollouts and slow updates.
+    None without two rows with a wall between them."""
+    if len(rows) < 2 or not rows[0].get("wall_s") or not rows[-1].get("wall_s"):
+        return None
+    seconds = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])
+    return (int(rows[-1]["step"]) - int(rows[0]["step"])) / seconds if seconds > 0 else None
+
+
 class ProgressLog:
     """progress.csv and the TensorBoard events of a run folder, written row by row.
 
