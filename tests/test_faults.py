@@ -243,6 +243,22 @@ def test_simulator_worker_errors_are_the_envs_errors():
         env.close()
 
 
+def test_a_training_script_without_the_main_guard_is_told_about_it(tmp_path):
+    """The simulator process imports the script that trains; without `if __name__ ==
+    "__main__":` it starts training again and fails: the error says what to add."""
+    script = tmp_path / "train_me.py"
+    script.write_text("from scenerep.training.env_process import EnvProcess\n"
+                      "EnvProcess(scenario='overtake').close()\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1
+    assert "simulator process exited with code 1 without answering" in proc.stderr
+    assert 'under `if __name__ == "__main__":`' in proc.stderr
+    script.write_text("from scenerep.training.env_process import EnvProcess\n"
+                      "if __name__ == '__main__':\n    EnvProcess(scenario='overtake').close()\n")
+    ok = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert ok.returncode == 0, ok.stderr
+
+
 def test_cli_reports_a_bad_simulator_setting_in_one_line(tmp_path):
     """`train --backend nope` / `--frame-skip 0` (the env is built in the worker) exit 2
     with an error naming the setting, and no traceback from either process."""

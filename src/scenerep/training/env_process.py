@@ -9,7 +9,8 @@ runs stay reproducible.
 Errors reach the trainer as they would without the worker: a `ValueError` in the worker
 (a bad setting, also while building the env) is raised again as a `ValueError` with its
 message, anything else as a `RuntimeError` carrying the worker's traceback, and a worker
-that dies without answering as a `RuntimeError` naming its exit code. The worker ignores
+that dies without answering as a `RuntimeError` naming its exit code (and, for one that
+exits while starting, the `__main__` guard a training script needs). The worker ignores
 SIGINT: a Ctrl-C in a terminal reaches the whole process group, and the trainer, not the
 worker, decides when to stop (it finishes the step in flight and closes the worker).
 """
@@ -78,11 +79,13 @@ class EnvProcess:
         self._proc = ctx.Process(target=_worker, args=(child, env_kwargs), daemon=True)
         self._proc.start()
         child.close()
+        self._starting = True
         try:
             self.observation_space, self.action_space, self._config = self._call("describe")
         except BaseException:
             self.close()
             raise
+        self._starting = False
 
     def _gone(self) -> RuntimeError:
         """The error for a worker that stopped answering (it crashed or was killed)."""
@@ -94,8 +97,12 @@ class EnvProcess:
             how = f"was killed by signal {signal.Signals(-code).name}"
         else:
             how = f"exited with code {code}"
+        hint = ""
+        if self._starting and code == 1:  # the usual cause: the child imported a script without the guard
+            hint = ("; if a Python script started it, start training under `if __name__ == \"__main__\":` "
+                    "(the simulator process imports the script and, without the guard, starts training again)")
         return RuntimeError(f"the simulator process {how} without answering; train with --no-overlap "
-                            f"to run the simulator in the training process and see the error there")
+                            f"to run the simulator in the training process and see the error there{hint}")
 
     def _send(self, msg: tuple) -> None:
         try:
