@@ -279,3 +279,9 @@ def test_an_unusable_out_is_one_line(out, expected, tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     _fails(["evaluate", "--agent", "rdm", "--scenario", "overtake", "--episodes", "1", "--out",
             str(tmp_path / out)], tmp_path, capsys, f"--out {tmp_path / out}", expected)
+
+
+def test_compile_for_an_agent_without_encoders_is_one_line(tmp_path, capsys):
+    """`--compile` is for the SAC family's encoders: PPO's is refused before a folder is made."""
+    _fails(["train", "--agent", "ppo", "--compile", "--out", str(tmp_path / "new")], tmp_path, capsys,
+           "--compile: agent 'ppo' has no encoders to compile", "valid: scenerep")

@@ -82,6 +82,10 @@ def test_the_paper_grids():
     ("[grid\n", "not valid TOML"),
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train.left_turn]\nsteps=5\n",
      r"\[train.left_turn\] names no scenario of \[grid\]"),
+    ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train.ppo]\ncompile=true\n",
+     r"\[train.ppo\] names no scenario of \[grid\] scenarios \['overtake'\], no agent of \['mst'\]"),
+    ("[grid]\nagents=['ppo']\nscenarios=['overtake']\nseeds=[0]\n[train.ppo]\ncompile=true\n",
+     r"--compile: agent 'ppo' has no encoders to compile"),
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train.overtake]\nstep=5\n",
      r"\[train.overtake\] has no field"),
     ("[grid]\nagents=['mst']\nscenarios=['overtake']\nseeds=[0]\n[train.overtake]\nseed=5\n",
@@ -264,6 +268,20 @@ def test_a_scenario_table_overrides_train_for_that_scenario_only(tmp_path):
     assert trials["left_turn"]["steps"] == 500 and trials["left_turn"]["backend_kwargs"] == {"junctions": "straight"}
     assert trials["overtake"]["steps"] == 300 and "backend_kwargs" not in trials["overtake"]
     assert trials["left_turn"]["frame_skip"] == trials["overtake"]["frame_skip"] == 3
+
+
+def test_an_agent_table_overrides_train_for_that_agent_only(tmp_path):
+    """[train.mst] compile = true: the mst trials compile, PPO's (it cannot) and the DT's do not;
+    an agent's table goes over its scenario's."""
+    spec = tmp_path / "s.toml"
+    spec.write_text("[grid]\nagents=['mst', 'ppo']\nscenarios=['overtake', 'left_turn']\nseeds=[0]\n"
+                    "[train]\nsteps=300\n[train.left_turn]\nsteps=500\n[train.mst]\ncompile=true\n"
+                    "[train.dt]\nthreads=2\n[dt]\nsources=['mst']\nepisodes=5\nsteps=10\n")
+    trials = {(t.agent, t.scenario): t.train for t in load_sweep(spec).trials}
+    assert trials["mst", "left_turn"]["compile"] and trials["mst", "overtake"]["compile"]
+    assert "compile" not in trials["ppo", "left_turn"] and "compile" not in trials["dt", "left_turn"]
+    assert trials["mst", "left_turn"]["steps"] == trials["ppo", "left_turn"]["steps"] == 500
+    assert trials["dt", "overtake"]["threads"] == 2 and "threads" not in trials["mst", "overtake"]
 
 
 def _finished_trial(root: Path, trial, text: str) -> None:

@@ -191,12 +191,20 @@ def build_learner(name: str, obs_space: gym.spaces.Dict, config, device: torch.d
     return OffPolicyLearner(agent, obs_space, device, seed)
 
 
+def check_compile(cfg: TrainConfig) -> None:
+    """`compile` is for the SAC family's encoders (`SACAgent.compile_encoders`): an error for
+    another agent, before a run folder or simulator is made."""
+    if cfg.compile and cfg.agent not in PRESETS:
+        raise ValueError(f"--compile: agent {cfg.agent!r} has no encoders to compile; valid: {', '.join(PRESETS)}")
+
+
 def make_trainer(cfg: TrainConfig, agent_cfg, out: Path, resume: bool = False, progress: bool = True,
                  label: str | None = None) -> Trainer:
     """The `Trainer` of one run: the run folder `out` checked and locked first (resumed
     from its last checkpoint with `resume`), then its env (raster frames for the image
     agents) and the learner of agent `cfg.agent`."""
     out = Path(out)
+    check_compile(cfg)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
@@ -211,9 +219,6 @@ def make_trainer(cfg: TrainConfig, agent_cfg, out: Path, resume: bool = False, p
         try:
             learner = build_learner(cfg.agent, env.observation_space, agent_cfg, device, cfg.seed)
             if cfg.compile:
-                if not hasattr(learner.agent, "compile_encoders"):
-                    raise ValueError(f"--compile: agent {cfg.agent!r} has no encoders to compile; valid: "
-                                     f"{', '.join(PRESETS)}")
                 learner.agent.compile_encoders()
             return Trainer(cfg, learner, env, out, device, resume=resume, progress=progress, lock=lock, label=label)
         except BaseException:

@@ -19,7 +19,8 @@ A spec (see experiments/*.toml):
     [grid]       agents, scenarios, seeds (lists)
     [[variants]] name + settings (optional: another axis of the grid)
     [train]      TrainConfig fields of every trial (steps, frame_skip, backend, backend_kwargs, ...);
-                 [train.<scenario>] for one scenario only (its traffic, say), over [train]
+                 [train.<scenario>] for one scenario only (its traffic, say), over [train];
+                 [train.<agent>] for one agent only (`compile`, say), over both
     [settings]   agent settings applied to every agent whose config has the field;
                  [settings.<agent>] for one agent only
     [evaluate]   checkpoints (best, last), split, episodes
@@ -51,6 +52,7 @@ from scenerep.registry import (
     CONFIG_CLASSES,
     LEARNED,
     check_agent,
+    check_compile,
     config_class,
     default_config,
     make_trainer,
@@ -156,14 +158,18 @@ def load_sweep(path: str | Path) -> Sweep:
             raise ValueError(f"{path}: every [[variants]] needs a unique name, got {names}")
     train = dict(spec.get("train") or {})
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    # A table under [train] named after a scenario holds that scenario's own fields; a dict
-    # valued TrainConfig field (backend_kwargs, raster) is a field, not a scenario.
-    per_scenario = {k: train.pop(k) for k in list(train) if isinstance(train[k], dict) and k not in train_fields}
-    for name in per_scenario:
-        if name not in scenarios:
-            raise ValueError(f"{path}: [train.{name}] names no scenario of [grid] scenarios {scenarios} "
-                             f"and is no [train] field")
-    for where, fields_ in (("[train]", train), *((f"[train.{k}]", v) for k, v in per_scenario.items())):
+    # A table under [train] named after a scenario or an agent holds that scenario's or
+    # agent's own fields (an agent's go last); a dict valued TrainConfig field
+    # (backend_kwargs, raster) is a field, not a table.
+    tables = {k: train.pop(k) for k in list(train) if isinstance(train[k], dict) and k not in train_fields}
+    agent_names = [*agents, *(["dt"] if spec.get("dt") else [])]
+    for name in tables:
+        if name not in scenarios and name not in agent_names:
+            raise ValueError(f"{path}: [train.{name}] names no scenario of [grid] scenarios {scenarios}, no agent of "
+                             f"{agent_names} and is no [train] field")
+    per_scenario = {k: v for k, v in tables.items() if k in scenarios}
+    per_agent_train = {k: v for k, v in tables.items() if k not in scenarios}
+    for where, fields_ in (("[train]", train), *((f"[train.{k}]", v) for k, v in tables.items())):
         for key in ("agent", "scenario", "seed"):
             if key in fields_:
                 raise ValueError(f"{path}: {where} {key} is set by [grid]")
@@ -206,8 +212,8 @@ def load_sweep(path: str | Path) -> Sweep:
                         if missing:
                             raise ValueError(f"{path}: [settings.{agent}] has no field(s) {missing}")
                     trial = Trial(trial_id, agent, scenario, seed, variant,
-                                  {**train, **per_scenario.get(scenario, {}), "agent": agent, "scenario": scenario,
-                                   "seed": seed}, own, evaluate)
+                                  {**train, **per_scenario.get(scenario, {}), **per_agent_train.get(agent, {}),
+                                   "agent": agent, "scenario": scenario, "seed": seed}, own, evaluate)
                     if trial.learned:
                         trial_configs(trial)  # a bad value fails now, not hours into the sweep
                     trials.append(trial)
@@ -220,7 +226,8 @@ def load_sweep(path: str | Path) -> Sweep:
         for scenario in scenarios:
             # Its frame skip is its data's (the collector records the source run's), so the
             # grid's is not a setting of the DT run.
-            base = {k: v for k, v in {**train, **per_scenario.get(scenario, {})}.items() if k != "frame_skip"}
+            base = {k: v for k, v in {**train, **per_scenario.get(scenario, {}), **per_agent_train.get("dt", {})}.items()
+                    if k != "frame_skip"}
             for seed in dt["seeds"]:
                 trial = Trial(f"dt_{scenario}_s{seed}", "dt", scenario, seed, None,
                               {**base, "agent": "dt", "scenario": scenario, "seed": seed,
@@ -275,6 +282,7 @@ def _dt_section(spec: dict, agents: list[str], seeds: list[int], path: Path) -> 
 def trial_configs(trial: Trial) -> tuple[TrainConfig, Any]:
     """The TrainConfig and agent config of a learned trial."""
     train = TrainConfig(**trial.train)
+    check_compile(train)
     return train, default_config(trial.agent, **trial.settings)
 
 
