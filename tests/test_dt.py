@@ -369,6 +369,20 @@ def test_the_last_checkpoint_can_drive_the_collector(tiny_run, tmp_path):
         collect_dataset(tiny_run, 5, out=None, max_attempts=1, device="cpu", progress=False, checkpoint="first")
 
 
+def test_a_collection_without_one_success_gives_up(tiny_run, tmp_path):
+    """A policy that never reaches the goal (full speed into the slow car ahead) stops after
+    `give_up_after` attempts, not `max_attempts`; one that succeeds goes on to what it wants."""
+    def crash(obs):
+        return np.array([1.0, 0.0], np.float32)
+
+    ds = collect_dataset(tiny_run, 2, out=None, max_attempts=20, give_up_after=3, device="cpu", progress=False,
+                         policy_fn=crash)
+    assert len(ds) == 0 and ds.meta["episodes_attempted"] == 3 and ds.meta["outcomes"] == {"collision": 3}
+    ds = collect_dataset(tiny_run, 2, out=None, max_attempts=20, give_up_after=1, device="cpu", progress=False,
+                         policy_fn=lambda obs: np.array([1.0, 1.0], np.float32))  # passes on the left
+    assert len(ds) == 2 and ds.meta["episodes_attempted"] == 2
+
+
 def test_collector_stores_the_states_that_occurred(tiny_run, tmp_path):
     """A scripted policy (full speed, change left: passes the slow car) logs the observation
     it is shown at each step; the dataset must hold exactly those, all distinct."""

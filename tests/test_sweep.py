@@ -364,7 +364,7 @@ def test_dt_trials_learn_from_the_best_finished_source_run(tmp_path, monkeypatch
     sweep = load_sweep(spec)
     assert [t.id for t in sweep.trials] == ["mst_overtake_s0", "rdm_overtake", "dt_overtake_s0"]
     src, _, dt = sweep.trials
-    assert dt.offline == {"sources": ["mst"], "episodes": 2, "max_attempts": 12}
+    assert dt.offline == {"sources": ["mst"], "episodes": 2, "max_attempts": 12, "give_up_after": 1000}
     # [settings] where DT has the field, then [settings.dt]
     assert dt.settings == {"warmup_steps": 20, "batch_size": 4, "heads": 2, "context": 5}
     assert dt.train["steps"] == 20 and "frame_skip" not in dt.train  # its frame skip is its data's

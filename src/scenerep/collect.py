@@ -73,6 +73,7 @@ def collect_dataset(
     *,
     out: Path | None,
     max_attempts: int | None = None,
+    give_up_after: int | None = None,
     scenario: str | None = None,
     split: str = "train",
     checkpoint: str = "best",
@@ -91,7 +92,9 @@ def collect_dataset(
     the run's scenario (or `scenario`) and `split`, with the run's frame_skip, state sizes
     and backend settings, over episodes COLLECT_EPISODE_OFFSET + i, i = 0, 1, .... Stops
     when `episodes_wanted` successes are kept or after `max_attempts` episodes (None:
-    20 x episodes_wanted). The meta records the source run and the success ratio.
+    20 x episodes_wanted), or after `give_up_after` episodes if none of them succeeded (a
+    policy that never reaches the goal would otherwise drive all `max_attempts`). The meta
+    records the source run and the success ratio.
 
     Long collections are resumable: every `save_every` episodes the episodes so far go to
     `<out>.partial.npz` (atomically); `resume=True` continues from there. The policy's
@@ -169,7 +172,8 @@ def collect_dataset(
 
         bar = tqdm(total=episodes_wanted, unit="episode", desc=f"collect {scenario}", dynamic_ncols=True)
     try:
-        while len(kept) < episodes_wanted and attempts < max_attempts:
+        while (len(kept) < episodes_wanted and attempts < max_attempts
+               and (kept or give_up_after is None or attempts < give_up_after)):
             # This episode's action noise depends on its index only (exact resume).
             torch.manual_seed(COLLECT_EPISODE_OFFSET + attempts)
             if isinstance(getattr(agent, "generator", None), torch.Generator):

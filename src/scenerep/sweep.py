@@ -25,7 +25,8 @@ A spec (see experiments/*.toml):
                  [settings.<agent>] for one agent only
     [evaluate]   checkpoints (best, last), split, episodes
     [dt]         the Decision Transformer (optional): sources (agents of the grid), seeds,
-                 episodes (successful ones to collect), steps (its updates), max_attempts;
+                 episodes (successful ones to collect), steps (its updates), max_attempts,
+                 give_up_after (attempts without one success that end the collection, 1000);
                  its settings under [settings.dt]. Its trials run after the others: each
                  collects from the best-testing finished source trial of its scenario
     [resources]  cpus_per_trial, gpus_per_trial
@@ -64,7 +65,7 @@ from scenerep.training.run_folder import CHECKPOINTS, has_last_checkpoint, last_
 
 SPEC_SECTIONS = ("name", "description", "grid", "variants", "train", "settings", "evaluate", "dt",
                  "resources", "estimate")
-DT_KEYS = ("sources", "seeds", "episodes", "steps", "max_attempts")
+DT_KEYS = ("sources", "seeds", "episodes", "steps", "max_attempts", "give_up_after")
 
 
 @dataclass(frozen=True)
@@ -233,7 +234,7 @@ def load_sweep(path: str | Path) -> Sweep:
                               {**base, "agent": "dt", "scenario": scenario, "seed": seed,
                                "steps": dt["steps"]},
                               own, EvalSpec(("best",), evaluate.split, evaluate.episodes),
-                              {k: dt[k] for k in ("sources", "episodes", "max_attempts")})
+                              {k: dt[k] for k in ("sources", "episodes", "max_attempts", "give_up_after")})
                 trial_configs(trial)
                 trials.append(trial)
     resources = spec.get("resources") or {}
@@ -271,7 +272,8 @@ def _dt_section(spec: dict, agents: list[str], seeds: list[int], path: Path) -> 
     out = {"sources": list(sources), "seeds": [int(s) for s in section.get("seeds", seeds[:1])],
            "episodes": int(section.get("episodes", 500)), "steps": int(section.get("steps", 2500))}
     out["max_attempts"] = int(section.get("max_attempts", 20 * out["episodes"]))
-    for key in ("episodes", "steps", "max_attempts"):
+    out["give_up_after"] = int(section.get("give_up_after", 1000))
+    for key in ("episodes", "steps", "max_attempts", "give_up_after"):
         if out[key] < 1:
             raise ValueError(f"{path}: [dt] {key} must be >= 1, got {out[key]}")
     if not out["seeds"]:
@@ -455,12 +457,13 @@ def _train_dt(root: Path, trial: Trial, device: str | None, progress: bool) -> d
                   flush=True)
         dataset = collect_dataset(trial_dir(root, source["trial"]) / "run", trial.offline["episodes"],
                                   out=data, max_attempts=trial.offline["max_attempts"],
+                                  give_up_after=trial.offline["give_up_after"],
                                   checkpoint=source["checkpoint"], device=device or "auto", progress=progress,
                                   resume=True, label=f"[{trial.id}] collect")
         if len(dataset) == 0:
             data.unlink()
             raise RuntimeError(f"[{trial.id}] {source['trial']} succeeded in none of "
-                               f"{trial.offline['max_attempts']} collected episodes: nothing for the "
+                               f"{dataset.meta['episodes_attempted']} collected episodes: nothing for the "
                                f"Decision Transformer to learn from")
     train, cfg = trial_configs(trial)
     if device is not None:

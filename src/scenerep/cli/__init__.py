@@ -164,6 +164,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from scenerep.collect import collect_dataset
 
     ds = collect_dataset(Path(args.run), args.episodes, out=Path(args.out), max_attempts=args.max_attempts,
+                         give_up_after=args.give_up_after,
                          split=args.split, checkpoint=args.checkpoint, device=args.device, resume=args.resume)
     print(f"kept {len(ds)} successful episodes ({ds.num_steps} steps) in {args.out}; "
           f"attempted {ds.meta.get('episodes_attempted')}")
@@ -348,6 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--episodes", type=positive_int, default=500, help="successful episodes to keep")
     c.add_argument("--max-attempts", type=positive_int, default=None,
                    help="give up after this many episodes (default 20x)")
+    c.add_argument("--give-up-after", type=positive_int, default=None,
+                   help="give up after this many episodes if none succeeded (default: never)")
     c.add_argument("--split", default="train", choices=SPLITS)
     c.add_argument("--device", default="auto", choices=DEVICES)
     c.add_argument("--out", required=True, help="dataset file (.npz)")
