@@ -227,8 +227,8 @@ def load_sweep(path: str | Path) -> Sweep:
         for scenario in scenarios:
             # Its frame skip is its data's (the collector records the source run's), so the
             # grid's is not a setting of the DT run.
-            base = {k: v for k, v in {**train, **per_scenario.get(scenario, {}), **per_agent_train.get("dt", {})}.items()
-                    if k != "frame_skip"}
+            fields_of = {**train, **per_scenario.get(scenario, {}), **per_agent_train.get("dt", {})}
+            base = {k: v for k, v in fields_of.items() if k != "frame_skip"}
             for seed in dt["seeds"]:
                 trial = Trial(f"dt_{scenario}_s{seed}", "dt", scenario, seed, None,
                               {**base, "agent": "dt", "scenario": scenario, "seed": seed,
