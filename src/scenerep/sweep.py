@@ -93,7 +93,8 @@ class Trial:
     evaluate: EvalSpec
     offline: dict[str, Any] | None = None
     """A Decision Transformer trial's data: `sources` (agents whose finished trials of its
-    scenario it may learn from), `episodes` (successful ones to collect), `max_attempts`."""
+    scenario it may learn from), `episodes` (successful ones to collect), `max_attempts`,
+    `give_up_after`: the [dt] section but its seeds and steps (a trial has its own)."""
 
     @property
     def learned(self) -> bool:
@@ -234,7 +235,7 @@ def load_sweep(path: str | Path) -> Sweep:
                               {**base, "agent": "dt", "scenario": scenario, "seed": seed,
                                "steps": dt["steps"]},
                               own, EvalSpec(("best",), evaluate.split, evaluate.episodes),
-                              {k: dt[k] for k in ("sources", "episodes", "max_attempts", "give_up_after")})
+                              {k: v for k, v in dt.items() if k not in ("seeds", "steps")})
                 trial_configs(trial)
                 trials.append(trial)
     resources = spec.get("resources") or {}

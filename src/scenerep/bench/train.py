@@ -24,7 +24,7 @@ import torch
 
 from scenerep.bench.learner import check_device
 from scenerep.envs.scenario_env import ScenarioEnv
-from scenerep.registry import LEARNED, default_config, make_trainer
+from scenerep.registry import LEARNED, PRESETS, default_config, make_trainer
 from scenerep.training.config import TrainConfig
 from scenerep.training.run_folder import rows_rate
 
@@ -49,14 +49,14 @@ def _ours(agent: str, scenario: str, frame_skip: int, steps: int, warmup: int, b
           compile: bool = False) -> float:
     log_every = max(min(100, steps // 4), 1)
     settings: dict[str, Any] = {}
-    if agent != "ppo":
+    if agent in PRESETS:  # the SAC family: warm-up, batch and update settings
         settings = dict(warmup_steps=warmup, batch_size=batch_size, update_every=update_every,
                         update_every_mode=update_every_mode)
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         cfg = TrainConfig(agent=agent, scenario=scenario, steps=warmup + steps, seed=seed, frame_skip=frame_skip,
                           threads=threads, log_every=log_every, checkpoint_every=10**6, device=device,
-                          compile=compile and agent != "ppo")
+                          compile=compile and agent in PRESETS)  # only the SAC family compiles (check_compile)
         make_trainer(cfg, default_config(agent, **settings), run, progress=False).train()
         with open(run / "progress.csv", newline="") as f:
             # timed from the end of the first window after the warm-up (it holds the first update)
