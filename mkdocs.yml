@@ -96,7 +96,7 @@ nav:
       - The SLT setting: experiments/slt.md
       - Full runs on roundabout_a: experiments/roundabout-a.md
       - Full runs on roundabout_b: experiments/roundabout-b.md
-      - Why double_merge is never solved: experiments/double-merge.md
+      - Full runs on double_merge: experiments/double-merge.md
       - Calibration (rule-based drivers): experiments/calibration.md
       - A longer SMARTS training run: experiments/smarts-training.md
       - SMARTS traffic that does not yield: experiments/smarts-traffic.md
