@@ -96,6 +96,7 @@ nav:
       - The SLT setting: experiments/slt.md
       - Full runs on roundabout_a: experiments/roundabout-a.md
       - Full runs on roundabout_b: experiments/roundabout-b.md
+      - Full runs on roundabout_c: experiments/roundabout-c.md
       - Full runs on double_merge: experiments/double-merge.md
       - Calibration (rule-based drivers): experiments/calibration.md
       - A longer SMARTS training run: experiments/smarts-training.md
