@@ -126,21 +126,28 @@ def test_a_variant_can_have_its_own_steps_per_s(tmp_path):
 
 def test_a_scenario_can_cost_more_per_step(tmp_path):
     """`scenario_cost` divides a rate for that scenario's trials (roundabout C steps at about
-    half the left turn's rate), and a finished trial's measured rate is scaled back by it."""
+    half the left turn's rate), and a finished trial's measured rate is scaled back by it
+    for the agent's rate; where the sweep's own trials have run on a scenario, their rate
+    there prices its other trials, unscaled."""
     spec = tmp_path / "s.toml"
-    head = "[grid]\nagents=['mst']\nscenarios=['overtake', 'left_turn']\nseeds=[0]\n[train]\nsteps=3600\n"
+    head = "[grid]\nagents=['mst']\nscenarios=['overtake', 'left_turn']\nseeds=[0, 1]\n[train]\nsteps=3600\n"
     spec.write_text(head + "[estimate]\nsteps_per_s={mst=1}\nscenario_cost={left_turn=2}\n")
     sweep = load_sweep(spec)
     text = plan(tmp_path / "out", sweep, sweep.trials)
-    assert "expected: 3.0 CPU-hours" in text and "left_turn x2 per step" in text  # 1 h + 2 h
-    # a left-turn trial measured at 4 steps/s: 8 on the rates' scenario, so overtake's 3600
-    # steps take 450 s; the left turn (no checkpoint, all its steps still to train) 900 s
-    lt = next(t for t in sweep.trials if t.scenario == "left_turn")
-    run = tmp_path / "out" / "trials" / lt.id / "run"
-    run.mkdir(parents=True)
-    (run / "progress.csv").write_text("step,steps_per_s\n1800,4\n3600,4\n")
-    hours, rates = estimate_hours(tmp_path / "out", sweep, sweep.trials)
-    assert rates["mst"] == 8 and hours == pytest.approx((900 + 450) / 3600)
+    assert "expected: 6.0 CPU-hours" in text and "left_turn x2 per step" in text  # 2 x (1 h + 2 h)
+    # seed 0 measured on both: the left turn at 4 steps/s (8 on the rates' scenario), overtake
+    # at 2: the agent's rate is their median, 5, but each scenario's trials take their own
+    # (no checkpoints, so every trial has all its 3600 steps still to train)
+    for scenario, rate in (("overtake", 2), ("left_turn", 4)):
+        t = next(t for t in sweep.trials if t.scenario == scenario and t.seed == 0)
+        run = tmp_path / "out" / "trials" / t.id / "run"
+        run.mkdir(parents=True)
+        (run / "progress.csv").write_text(f"step,steps_per_s\n1800,{rate}\n3600,{rate}\n")
+    hours, rates, own = estimate_hours(tmp_path / "out", sweep, sweep.trials)
+    assert rates["mst"] == 5 and own == {("mst", "overtake"): 2, ("mst", "left_turn"): 4}
+    assert hours == pytest.approx(2 * (3600 / 2 + 3600 / 4) / 3600)
+    assert "mst on left_turn 4 (its trials); mst on overtake 2 (its trials)" in plan(tmp_path / "out", sweep,
+                                                                                     sweep.trials)
     for bad, match in (("{lefturn=2}", r"scenario_cost names no scenario.*lefturn.*valid: left_turn, overtake"),
                        ("{left_turn=0}", "must be > 0")):
         spec.write_text(head + f"[estimate]\nscenario_cost={bad}\n")

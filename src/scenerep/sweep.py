@@ -510,36 +510,51 @@ def run_rate(progress_csv: Path) -> float | None:
     return statistics.median(float(r["steps_per_s"]) for r in rows[h:])
 
 
-def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> tuple[float, dict[str, float]]:
-    """CPU-hours still to train, from each agent's steps/s: measured in this sweep's own
-    trials (the median over trials of `run_rate`; a DT trial's, its updates over the whole
-    trial's wall), else the spec's [estimate]."""
-    import statistics
-
-    measured: dict[str, list[float]] = {}
+def measured_rates(root: Path, sweep: Sweep) -> dict[tuple[str, str], list[float]]:
+    """Steps/s of this sweep's own trials, by (`rate_key`, scenario): a trained trial's
+    `run_rate`; a DT trial's, once finished, its updates over its whole wall (collecting its
+    episodes, training, testing, over all its sittings: its updates are the quick part)."""
+    measured: dict[tuple[str, str], list[float]] = {}
     for t in sweep.trials:
-        p = trial_dir(root, t) / "run" / "progress.csv"
+        rate = None
         if t.offline:
-            # its updates are the quick part: a finished trial's steps over its whole wall
-            # (collecting its episodes, training, testing, over all its sittings) is its rate
             done = trial_dir(root, t) / "DONE"
             if done.exists():
                 rec = json.loads(done.read_text())
                 if rec.get("steps") and rec.get("wall_s"):
-                    measured.setdefault(rate_key(t), []).append(rec["steps"] / rec["wall_s"])
-        elif p.exists() and (rate := run_rate(p)):
-            # times its scenario's cost: the rate on the scenario the others are given for
-            measured.setdefault(rate_key(t), []).append(rate * sweep.scenario_cost.get(t.scenario, 1.0))
-    rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in measured.items() if v}}
+                    rate = rec["steps"] / rec["wall_s"]
+        elif (p := trial_dir(root, t) / "run" / "progress.csv").exists():
+            rate = run_rate(p)
+        if rate:
+            measured.setdefault((rate_key(t), t.scenario), []).append(rate)
+    return measured
+
+
+def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]
+                   ) -> tuple[float, dict[str, float], dict[tuple[str, str], float]]:
+    """CPU-hours still to train. A trial's steps/s: the median of this sweep's own trials of
+    its agent (or variant) on its scenario, where any has run; else its agent's rate over
+    the sweep's trials on every scenario (each scaled back by its scenario's cost) or, with
+    none run, the spec's [estimate], divided by its scenario's cost. Returns the hours, the
+    agents' rates and the (agent, scenario) rates measured."""
+    import statistics
+
+    measured = measured_rates(root, sweep)
+    scaled: dict[str, list[float]] = {}
+    for (key, scenario), rates_ in measured.items():
+        # times its scenario's cost: the rate on the scenario the others are given for
+        scaled.setdefault(key, []).extend(r * sweep.scenario_cost.get(scenario, 1.0) for r in rates_)
+    rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in scaled.items()}}
+    own = {k: statistics.median(v) for k, v in measured.items()}
     hours = 0.0
     for t in trials:
         if not t.learned or trial_status(root, t) == "done":
             continue
         remaining = int(t.train.get("steps", TrainConfig.steps)) - trained_steps(trial_dir(root, t) / "run")
-        rate = trial_rate(rates, t, sweep.scenario_cost)
+        rate = own.get((rate_key(t), t.scenario)) or trial_rate(rates, t, sweep.scenario_cost)
         if rate:
             hours += remaining / rate / 3600 * sweep.cpus_per_trial
-    return hours, rates
+    return hours, rates, own
 
 
 def plan(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> str:
@@ -548,11 +563,14 @@ def plan(root: Path, sweep: Sweep, trials: Sequence[Trial]) -> str:
     for t in trials:
         steps = t.train.get("steps", TrainConfig.steps) if t.learned else "-"
         lines.append(f"  {t.id:<40} {trial_status(root, t):<22} steps {steps}")
-    hours, rates = estimate_hours(root, sweep, trials)
+    hours, rates, own = estimate_hours(root, sweep, trials)
     unknown = sorted({t.agent for t in trials if t.learned and trial_rate(rates, t) is None})
     costs = "".join(f", {s} x{c:.3g} per step" for s, c in sorted(sweep.scenario_cost.items()))
+    listed = {(rate_key(t), t.scenario) for t in trials}
+    measured = "".join(f"; {a} on {s} {r:.3g} (its trials)" for (a, s), r in sorted(own.items()) if (a, s) in listed)
     lines.append(f"expected: {hours:.1f} CPU-hours of training at steps/s " +
                  (", ".join(f"{a} {r:.3g}" for a, r in sorted(rates.items())) or "(none measured)") + costs +
+                 measured +
                  (f"; no steps/s known for {', '.join(unknown)} (add [estimate] steps_per_s)" if unknown else ""))
     return "\n".join(lines)
 
