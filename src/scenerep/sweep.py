@@ -541,9 +541,9 @@ def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]
 
     measured = measured_rates(root, sweep)
     scaled: dict[str, list[float]] = {}
-    for (key, scenario), rates_ in measured.items():
+    for (key, scenario), values in measured.items():
         # times its scenario's cost: the rate on the scenario the others are given for
-        scaled.setdefault(key, []).extend(r * sweep.scenario_cost.get(scenario, 1.0) for r in rates_)
+        scaled.setdefault(key, []).extend(r * sweep.scenario_cost.get(scenario, 1.0) for r in values)
     rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in scaled.items()}}
     own = {k: statistics.median(v) for k, v in measured.items()}
     hours = 0.0
