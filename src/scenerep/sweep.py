@@ -484,9 +484,13 @@ def rate_key(trial: Trial) -> str:
 
 
 def trial_rate(rates: Mapping[str, float], trial: Trial,
-               scenario_cost: Mapping[str, float] | None = None) -> float | None:
-    """A trial's steps/s: its variant's (`rate_key`) where known, else its agent's, divided
+               scenario_cost: Mapping[str, float] | None = None,
+               measured: Mapping[tuple[str, str], float] | None = None) -> float | None:
+    """A trial's steps/s: the rate `measured` for its variant (`rate_key`) on its scenario,
+    unscaled, where there is one; else its variant's where known, else its agent's, divided
     by its scenario's cost (`Sweep.scenario_cost`, default 1)."""
+    if own := (measured or {}).get((rate_key(trial), trial.scenario)):
+        return own
     rate = rates.get(rate_key(trial)) or rates.get(trial.agent)
     return rate / (scenario_cost or {}).get(trial.scenario, 1.0) if rate else None
 
@@ -532,11 +536,10 @@ def measured_rates(root: Path, sweep: Sweep) -> dict[tuple[str, str], list[float
 
 def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]
                    ) -> tuple[float, dict[str, float], dict[tuple[str, str], float]]:
-    """CPU-hours still to train. A trial's steps/s: the median of this sweep's own trials of
-    its agent (or variant) on its scenario, where any has run; else its agent's rate over
-    the sweep's trials on every scenario (each scaled back by its scenario's cost) or, with
-    none run, the spec's [estimate], divided by its scenario's cost. Returns the hours, the
-    agents' rates and the (agent, scenario) rates measured."""
+    """CPU-hours still to train, at `trial_rate`: `measured` is the median of this sweep's own
+    trials of an agent (or variant) on a scenario; the agents' rates, the median over their
+    trials on every scenario (each scaled back by its scenario's cost), else the spec's
+    [estimate]. Returns the hours, the agents' rates and the (agent, scenario) rates measured."""
     import statistics
 
     measured = measured_rates(root, sweep)
@@ -551,7 +554,7 @@ def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]
         if not t.learned or trial_status(root, t) == "done":
             continue
         remaining = int(t.train.get("steps", TrainConfig.steps)) - trained_steps(trial_dir(root, t) / "run")
-        rate = own.get((rate_key(t), t.scenario)) or trial_rate(rates, t, sweep.scenario_cost)
+        rate = trial_rate(rates, t, sweep.scenario_cost, own)
         if rate:
             hours += remaining / rate / 3600 * sweep.cpus_per_trial
     return hours, rates, own
