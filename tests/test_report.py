@@ -407,6 +407,42 @@ def test_the_plan_lists_done_started_and_missing_seeds_with_the_hours_left(tmp_p
         build_report([root], tmp_path / "report", reps=REPS, plans=[tmp_path / "none.toml"])
 
 
+def test_the_plan_prices_a_cell_at_the_rate_its_committed_runs_trained_at(tmp_path):
+    """The plan's CPU-hours take the steps/s of the runs found for a sweep's trials, as the
+    sweep's --dry-run takes its own trials': a cell's runs price its rest; a cell with none,
+    its agent's rate scaled by its scenario's cost; the spec's estimate only without runs."""
+    from scenerep.analysis.report import committed_rate
+
+    spec = tmp_path / "plan.toml"
+    spec.write_text('name = "mini"\n[grid]\nagents = ["mst", "ppo"]\nscenarios = ["left_turn", "roundabout_c"]\n'
+                    'seeds = [0, 1]\n[train]\nsteps = 36000\n[settings]\nlr = 1e-4\ninit_alpha = 0.1\n'
+                    '[evaluate]\ncheckpoints = ["best"]\n[estimate]\nsteps_per_s = { mst = 10, ppo = 5 }\n'
+                    'scenario_cost = { roundabout_c = 2.0 }\n')
+    root = tmp_path / "runs"
+    run = _run(root, "mst", "left_turn", 0, steps=36_000, init_alpha=0.1)
+    (run / "policy.pt").write_bytes(b"weights")
+    _evaluate(run, 30)
+    with open(run / "progress.csv", "w", newline="") as f:  # 40 steps/s: 200 steps every 5 s
+        w = csv.writer(f)
+        w.writerow(["step", "episodes", "success_rate", "collision_rate", "stagnation_rate", "steps_per_s", "wall_s"])
+        for step in range(200, 36_001, 200):
+            w.writerow([step, step // 40, 0.5, 0.5, 0.0, 99.0, step / 40])
+    assert committed_rate(run) == pytest.approx(40.0)
+    build_report([root], tmp_path / "report", reps=REPS, plans=[spec])
+    rows = {(r["agent"], r["scenario"]): r for r in _rows(tmp_path / "report" / "plan_mini.csv")}
+    assert rows["mst", "left_turn"]["done"] == "0"
+    assert float(rows["mst", "left_turn"]["cpu_hours"]) == pytest.approx(36_000 / 40 / 3600, abs=0.01)
+    assert float(rows["mst", "roundabout_c"]["cpu_hours"]) == pytest.approx(72_000 / 20 / 3600, abs=0.01)
+    assert float(rows["ppo", "left_turn"]["cpu_hours"]) == pytest.approx(72_000 / 5 / 3600, abs=0.01)
+    # a DT run: its updates over the wall of collecting and of training
+    dt = tmp_path / "dt"
+    dt.mkdir()
+    (dt / "config.json").write_text(json.dumps({"dataset": {"meta": {"wall_s": 300.0}}}))
+    (dt / "progress.csv").write_text("step,loss_action,steps_per_s,wall_s\n200,0.1,2.0,100\n400,0.1,2.0,200\n")
+    assert committed_rate(dt, offline=True) == pytest.approx(400 / 500)
+    assert committed_rate(tmp_path / "none", offline=True) is None
+
+
 def test_a_run_whose_last_row_is_within_a_logging_interval_of_its_steps_is_done(tmp_path):
     """Progress rows every 200 of 1 100 steps end at 1 000 (a DT's 2 500 updates end on a row
     at 2 400): trained. A run whose rows stop at 800 stopped early."""

@@ -534,21 +534,28 @@ def measured_rates(root: Path, sweep: Sweep) -> dict[tuple[str, str], list[float
     return measured
 
 
+def pooled_rates(sweep: Sweep, measured: Mapping[tuple[str, str], Sequence[float]]
+                 ) -> tuple[dict[str, float], dict[tuple[str, str], float]]:
+    """The rates `trial_rate` takes from `measured` steps/s (by `rate_key` and scenario): each
+    agent's (or variant's), the median over every scenario of its rates times the scenario's
+    cost, else the spec's [estimate]; and the median on each (agent, scenario)."""
+    import statistics
+
+    scaled: dict[str, list[float]] = {}
+    for (key, scenario), values in measured.items():
+        # times its scenario's cost: the rate on the scenario the others are given for
+        scaled.setdefault(key, []).extend(r * sweep.scenario_cost.get(scenario, 1.0) for r in values)
+    rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in scaled.items()}}
+    return rates, {k: statistics.median(v) for k, v in measured.items() if v}
+
+
 def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]
                    ) -> tuple[float, dict[str, float], dict[tuple[str, str], float]]:
     """CPU-hours still to train, at `trial_rate`: `measured` is the median of this sweep's own
     trials of an agent (or variant) on a scenario; the agents' rates, the median over their
     trials on every scenario (each scaled back by its scenario's cost), else the spec's
     [estimate]. Returns the hours, the agents' rates and the (agent, scenario) rates measured."""
-    import statistics
-
-    measured = measured_rates(root, sweep)
-    scaled: dict[str, list[float]] = {}
-    for (key, scenario), values in measured.items():
-        # times its scenario's cost: the rate on the scenario the others are given for
-        scaled.setdefault(key, []).extend(r * sweep.scenario_cost.get(scenario, 1.0) for r in values)
-    rates = {**sweep.steps_per_s, **{a: statistics.median(v) for a, v in scaled.items()}}
-    own = {k: statistics.median(v) for k, v in measured.items()}
+    rates, own = pooled_rates(sweep, measured_rates(root, sweep))
     hours = 0.0
     for t in trials:
         if not t.learned or trial_status(root, t) == "done":

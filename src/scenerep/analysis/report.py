@@ -398,7 +398,7 @@ class PlannedCell:
 
     @property
     def hours(self) -> float | None:
-        """Single-run CPU-hours for the rest at the spec's steps/s (None: no estimate)."""
+        """Single-run CPU-hours for the rest at the cell's steps/s (None: no estimate)."""
         if not self.remaining_steps:
             return 0.0
         return self.remaining_steps / self.steps_per_s / 3600 if self.steps_per_s else None
@@ -431,17 +431,21 @@ def _evaluated(run: RunInfo, trial: Trial) -> bool:
 
 
 def plan_cells(found: Found, sweep: Sweep) -> list[PlannedCell]:
-    """The sweep's cells in its order, each with the seeds `found` holds done or started."""
-    from scenerep.sweep import trial_rate
+    """The sweep's cells in its order, each with the seeds `found` holds done or started, and
+    its steps/s as the sweep prices it (`scenerep.sweep.trial_rate`), from the rates of the
+    runs `found` holds of the sweep's trials in place of the sweep folder's own."""
+    from scenerep.sweep import pooled_rates, rate_key, trial_rate
 
     cells: dict[tuple, PlannedCell] = {}
+    first: dict[tuple, Trial] = {}
+    measured: dict[tuple[str, str], dict[Path, float]] = {}
     for trial in sweep.trials:
         backend = str(trial.train.get("backend", "highway"))
         key = (trial.agent, trial.variant, trial.scenario)
         cell = cells.get(key)
         if cell is None:
-            cell = cells[key] = PlannedCell(trial.agent, trial.variant, trial.scenario, backend, 0, [],
-                                            steps_per_s=trial_rate(sweep.steps_per_s, trial, sweep.scenario_cost))
+            cell = cells[key] = PlannedCell(trial.agent, trial.variant, trial.scenario, backend, 0, [])
+            first[key] = trial
         traffic = _traffic_of(trial)
         if not trial.learned:
             cell.evaluated = cell.evaluated or any(
@@ -462,6 +466,9 @@ def plan_cells(found: Found, sweep: Sweep) -> list[PlannedCell]:
 
         matches = [run for run in found.runs if run.scenario == trial.scenario and run.backend == backend
                    and run.seed == trial.seed and trains_it(run)]
+        for run in matches:
+            if rate := committed_rate(run.path, trial.offline):
+                measured.setdefault((rate_key(trial), trial.scenario), {})[run.path] = rate
         trained = [run for run in matches if trained_to(run, cell.steps)]
         evaluated = [run for run in trained if _evaluated(run, trial)]
         if any(run.weights for run in evaluated):
@@ -472,7 +479,30 @@ def plan_cells(found: Found, sweep: Sweep) -> list[PlannedCell]:
             cell.trained_only.append(trial.seed)
         elif matches:
             cell.partial[trial.seed] = max(run.steps for run in matches)
+    rates, own = pooled_rates(sweep, {k: list(v.values()) for k, v in measured.items()})
+    for key, cell in cells.items():
+        cell.steps_per_s = trial_rate(rates, first[key], sweep.scenario_cost, own)
     return list(cells.values())
+
+
+def committed_rate(run: Path, offline: bool = False) -> float | None:
+    """A run folder's training steps/s as the sweep measures its trial's (`measured_rates`):
+    an online run's `run_rate`; an offline (DT) run's updates over the wall of collecting its
+    dataset (its config's `dataset.meta.wall_s`) and of training, None without both."""
+    from scenerep.sweep import run_rate
+
+    progress = run / "progress.csv"
+    if not progress.exists():
+        return None
+    if not offline:
+        return run_rate(progress)
+    try:
+        collected = float(json.loads((run / "config.json").read_text())["dataset"]["meta"]["wall_s"])
+        with open(progress, newline="") as f:
+            last = list(csv.DictReader(f))[-1]
+        return int(last["step"]) / (collected + float(last["wall_s"]))
+    except (OSError, ValueError, KeyError, IndexError, TypeError):
+        return None
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -1396,8 +1426,10 @@ class _Report:
                  "trial's settings and traffic trained its planned steps, has every planned evaluation and kept "
                  "its weights "
                  "(runs on other settings or traffic, e.g. `junctions straight`, count in the tables above, "
-                 "not here). CPU-hours: the rest's steps at the spec's `[estimate] steps_per_s`, one run per "
-                 "core.", "")
+                 "not here). CPU-hours: the rest's steps, one run per core, at the steps/s the sweep would "
+                 "price them at (`scenerep sweep --dry-run`) with these runs for its trials: the median "
+                 "rate of the cell's runs, else of its agent's runs on every scenario (scaled by the "
+                 "spec's `scenario_cost`), else the spec's `[estimate] steps_per_s`.", "")
         for sweep in self.plans:
             cells = plan_cells(self.found, sweep)
             rows, rows_csv = [], []
