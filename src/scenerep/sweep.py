@@ -551,10 +551,9 @@ def pooled_rates(sweep: Sweep, measured: Mapping[tuple[str, str], Sequence[float
 
 def estimate_hours(root: Path, sweep: Sweep, trials: Sequence[Trial]
                    ) -> tuple[float, dict[str, float], dict[tuple[str, str], float]]:
-    """CPU-hours still to train, at `trial_rate`: `measured` is the median of this sweep's own
-    trials of an agent (or variant) on a scenario; the agents' rates, the median over their
-    trials on every scenario (each scaled back by its scenario's cost), else the spec's
-    [estimate]. Returns the hours, the agents' rates and the (agent, scenario) rates measured."""
+    """CPU-hours still to train, at `trial_rate` with the `pooled_rates` of this sweep's own
+    trials (`measured_rates`). Returns the hours, the agents' rates and the (agent, scenario)
+    rates measured."""
     rates, own = pooled_rates(sweep, measured_rates(root, sweep))
     hours = 0.0
     for t in trials:
