@@ -61,6 +61,10 @@ def test_the_paper_grids():
     assert [t.id for t in select(table2.trials, ["agent=rdm", "scenario=left_turn"])] == ["rdm_left_turn"]
     ppo = select(table2.trials, ["agent=ppo", "scenario=left_turn", "seed=0"])
     assert len(ppo) == 1 and "init_alpha" not in ppo[0].settings  # a SAC setting is not given to PPO
+    # one key's values are alternatives, different keys must all hold
+    two = select(table2.trials, ["agent=mst", "scenario=left_turn", "seed=0", "seed=2", "agent=ppo"])
+    assert sorted(t.id for t in two) == ["mst_left_turn_s0", "mst_left_turn_s2", "ppo_left_turn_s0", "ppo_left_turn_s2"]
+    assert select(table2.trials, ["agent=mst", "seed=7"]) == []
 
 
 @pytest.mark.parametrize("text, match", [

@@ -290,14 +290,16 @@ def trial_configs(trial: Trial) -> tuple[TrainConfig, Any]:
 
 
 def select(trials: Sequence[Trial], only: Iterable[str]) -> list[Trial]:
-    """Trials matching every `key=value` filter (keys: id, agent, scenario, seed, variant)."""
-    out = list(trials)
+    """Trials matching the `key=value` filters (keys: id, agent, scenario, seed, variant): a
+    trial must match every key given, and any one of the values given for a key, so
+    `seed=0 seed=1` picks both seeds."""
+    wanted: dict[str, set[str]] = {}
     for item in only:
         key, sep, value = item.partition("=")
         if not sep or key not in ("id", "agent", "scenario", "seed", "variant"):
             raise ValueError(f"--only takes KEY=VALUE with KEY one of id, agent, scenario, seed, variant; got {item!r}")
-        out = [t for t in out if str(getattr(t, key)) == value]
-    return out
+        wanted.setdefault(key, set()).add(value)
+    return [t for t in trials if all(str(getattr(t, key)) in values for key, values in wanted.items())]
 
 
 # ---------------------------------------------------------------------- trial folders

@@ -15,7 +15,8 @@ def add_parser(sub) -> None:
     s.add_argument("spec", help="sweep spec (TOML), e.g. experiments/smoke.toml")
     s.add_argument("--out", required=True, help="sweep folder: trials/<trial>/run, eval_*/, DONE")
     s.add_argument("--only", action="append", default=[], metavar="KEY=VALUE",
-                   help="run only the trials with this id, agent, scenario, seed or variant (repeatable: all must hold)")
+                   help="run only the trials with this id, agent, scenario, seed or variant (repeatable: every key given must "
+                        "hold, and one of a key's values: `--only seed=0 --only seed=1` runs both seeds)")
     s.add_argument("--max-concurrent", type=positive_int, default=None, metavar="N",
                    help="at most N trials at once (default: as many as the CPUs allow, one CPU per trial unless "
                         "the spec's [resources] says otherwise)")
