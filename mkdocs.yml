@@ -98,6 +98,7 @@ nav:
       - Full runs on roundabout_b: experiments/roundabout-b.md
       - Full runs on roundabout_c: experiments/roundabout-c.md
       - Full runs on double_merge: experiments/double-merge.md
+      - The ablation presets (Table V): experiments/ablations.md
       - Calibration (rule-based drivers): experiments/calibration.md
       - A longer SMARTS training run: experiments/smarts-training.md
       - SMARTS traffic that does not yield: experiments/smarts-traffic.md
