@@ -127,9 +127,9 @@ def test_preset_beats_random_by_margin(tmp_path, preset, random_success):
 
 
 def test_ppo_beats_random_by_margin_on_one_of_four_seeds(tmp_path, random_success):
-    """PPO (`PPO_SEEDS`): a learner that cannot learn stays below random on every seed (seed
-    2 at lr 1e-12, no learning in effect: 7% against random's 23%), so this fails when
-    PPO's update breaks."""
+    """PPO (`PPO_SEEDS`): without learning its policy scored below random (seed 2 at lr
+    1e-12, no update in effect: 7% against random's 23%), so this fails when PPO's update
+    breaks."""
     scores = {}
     for seed in PPO_SEEDS:
         trainer = train_on_overtake(tmp_path / f"ppo_s{seed}", "ppo", seed=seed)
