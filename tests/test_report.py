@@ -482,6 +482,28 @@ def test_the_papers_order_is_checked_pair_by_pair_with_the_intervals(tmp_path):
     assert "left_turn: `scenerep` 20 [11, 33] below `mst` 90 [79, 96] (paper 94 > 88)" in block
 
 
+def test_the_slt_verdict_compares_settings_on_the_same_traffic_only(tmp_path):
+    root = tmp_path / "runs"
+    straight = {"junctions": "straight"}
+    _evaluate(_run(root, "scenerep", "left_turn", 0), 30)  # 60% on the default traffic
+    _evaluate(_run(root, "mst", "left_turn", 0), 40)  # 80%
+    _evaluate(_run(root, "scenerep", "left_turn", 1, traffic=straight), 20)  # 40% on straight junctions
+    _evaluate(_run(root, "mst", "left_turn", 1, traffic=straight), 10)  # 20%
+    _evaluate(_run(root, "scenerep", "roundabout_a", 0), 45)  # each side on its own traffic only
+    _evaluate(_run(root, "mst", "roundabout_a", 0, traffic=straight), 5)
+    md = build_report([root], tmp_path / "report", reps=REPS).path.read_text()
+    slt = md.split("## The SLT question")[1].split("\n## ")[0]
+    left, rounda = slt.split("### roundabout_a")
+    verdicts = [line for line in left.splitlines() if line.startswith("**Verdict")]
+    assert len(verdicts) == 2  # one per traffic setting, the default first
+    assert "the default traffic" in verdicts[0] and "20 points below the best without it" in verdicts[0]
+    assert "traffic `junctions straight`" in verdicts[1] and "20 points above the best without it" in verdicts[1]
+    assert all("The paper: Proposed 94, MST 88." in v for v in verdicts)
+    # the old cross-traffic comparison (60 against 80 straight, or 40 against 80) is gone
+    assert not [line for line in rounda.splitlines() if line.startswith("**Verdict")]
+    assert "No traffic setting has best-checkpoint evaluations both with the SLT and without it" in rounda
+
+
 def test_the_slt_question_compares_settings_with_and_without_the_slt(tmp_path):
     from scenerep.analysis.report import SLT_README_BEGIN, SLT_README_END, slt_readme_block, update_readme
 

@@ -1245,7 +1245,8 @@ class _Report:
                  f"without it (`mst`), on each scenario where both were evaluated: {self.split} success % at the "
                  f"**{self.checkpoint}** and the {self.other} checkpoints (mean ± std over seeds, the Wilson "
                  "interval over the pooled episodes), the SLT's targets, horizon T_G and target rotation, the "
-                 "critic's rotation, the n-step return, and the commits that trained the runs.", "")
+                 "critic's rotation, the n-step return, and the commits that trained the runs. The verdicts "
+                 "below each table compare settings on the same traffic only.", "")
         for backend, s, rows, verdict in blocks:
             self.add(f"### {s} ({backend} backend)", "",
                      _md(["method", "SLT", "rotation", "n-step", "seeds", f"{self.checkpoint} success %",
@@ -1260,9 +1261,31 @@ class _Report:
         self.add(f"CSV (percent): `{name}`.", "")
 
     def _slt_verdict(self, scenario: str, ranked: list[tuple[str, str, Cell]]) -> str:
-        """One sentence: the highest mean success with the SLT against the highest without
-        (each side's settings with two seeds or more, where it has any), and whether their
-        Wilson intervals are disjoint."""
+        """One sentence per traffic setting that has runs on both sides: the highest mean
+        success with the SLT against the highest without it on the same traffic (each side's
+        settings with two seeds or more, where it has any), and whether their Wilson
+        intervals are disjoint. Runs on other traffic are not compared: the traffic moves
+        success as much as the SLT does (the left turn's `junctions straight` against its
+        default)."""
+        groups: dict[tuple[tuple[str, object], ...], list[tuple[str, str, Cell]]] = {}
+        for m, a, c in ranked:
+            groups.setdefault(tuple(sorted(self.found.traffic[c.results[0].path].items())), []).append((m, a, c))
+        _, p1 = _paper_cell(self.paper, "test_results", "scenerep", scenario)
+        _, p2 = _paper_cell(self.paper, "test_results", "mst", scenario)
+        paper = f" The paper: Proposed {p1['success']}, MST {p2['success']}." if p1 and p2 else ""
+        lines = []
+        for traffic in sorted(groups, key=lambda t: (len(t), t)):  # the default traffic first
+            line = self._slt_verdict_on(groups[traffic], traffic)
+            if line:
+                lines.append(line + paper)
+        if not lines:
+            return (f"No traffic setting has {self.checkpoint}-checkpoint evaluations both with the SLT and "
+                    "without it, so nothing is compared.")
+        return "\n\n".join(lines)
+
+    def _slt_verdict_on(self, ranked: list[tuple[str, str, Cell]],
+                        traffic: tuple[tuple[str, object], ...]) -> str | None:
+        """The verdict sentence of one traffic setting, or None where one side has no runs."""
         def pick(slt: bool) -> tuple[str, Cell] | None:
             side = [(m, c) for m, a, c in ranked if _has_slt(a) == slt]
             several = [(m, c) for m, c in side if c.seeds >= 2]
@@ -1271,20 +1294,19 @@ class _Report:
 
         w, wo = pick(True), pick(False)
         if w is None or wo is None:
-            return f"No setting on one side has a {self.checkpoint}-checkpoint evaluation."
+            return None
+        where = ("the default traffic" if not traffic else
+                 "traffic " + ", ".join(f"`{k} {v}`" for k, v in traffic))
         seeds = "two seeds or more" if w[1].seeds >= 2 and wo[1].seeds >= 2 else "any seed count"
         (m1, c1), (m2, c2) = w, wo
         d = 100 * (c1.rates["success_rate"][0] - c2.rates["success_rate"][0])
         gap = f"{abs(d):.0f} points {'above' if d > 0 else 'below'}" if round(d) else "level with"
         disjoint = c1.wilson[1] < c2.wilson[0] or c2.wilson[1] < c1.wilson[0]
-        _, p1 = _paper_cell(self.paper, "test_results", "scenerep", scenario)
-        _, p2 = _paper_cell(self.paper, "test_results", "mst", scenario)
-        paper = f" The paper: Proposed {p1['success']}, MST {p2['success']}." if p1 and p2 else ""
-        return (f"**Verdict ({self.checkpoint} checkpoint, settings with {seeds}):** the best setting with the "
-                f"SLT, `{m1}` {_pm(*c1.rates['success_rate'])} {_interval(c1.wilson)} ({_seeds_text(c1)}), is "
-                f"{gap} the best without it, `{m2}` {_pm(*c2.rates['success_rate'])} "
+        return (f"**Verdict ({self.checkpoint} checkpoint, {where}, settings with {seeds}):** the best setting "
+                f"with the SLT, `{m1}` {_pm(*c1.rates['success_rate'])} {_interval(c1.wilson)} "
+                f"({_seeds_text(c1)}), is {gap} the best without it, `{m2}` {_pm(*c2.rates['success_rate'])} "
                 f"{_interval(c2.wilson)} ({_seeds_text(c2)}); the intervals "
-                f"{'are disjoint' if disjoint else 'overlap, so the difference is not resolved'}.{paper}")
+                f"{'are disjoint' if disjoint else 'overlap, so the difference is not resolved'}.")
 
     def curves(self) -> None:
         """Training success per scenario (Fig. 8): mean and standard error over seeds of each
