@@ -1269,12 +1269,14 @@ class _Report:
         default)."""
         groups: dict[tuple[tuple[str, object], ...], list[tuple[str, str, Cell]]] = {}
         for m, a, c in ranked:
-            groups.setdefault(tuple(sorted(self.found.traffic[c.results[0].path].items())), []).append((m, a, c))
+            traffic = tuple(sorted(self.found.traffic[c.results[0].path].items()))
+            groups.setdefault(traffic, []).append((m, a, c))
         _, p1 = _paper_cell(self.paper, "test_results", "scenerep", scenario)
         _, p2 = _paper_cell(self.paper, "test_results", "mst", scenario)
         paper = f" The paper: Proposed {p1['success']}, MST {p2['success']}." if p1 and p2 else ""
         lines = []
-        for traffic in sorted(groups, key=lambda t: (len(t), t)):  # the default traffic first
+        # the default traffic (no settings) first; repr, since a setting's values may mix types
+        for traffic in sorted(groups, key=lambda t: (len(t), repr(t))):
             line = self._slt_verdict_on(groups[traffic], traffic)
             if line:
                 lines.append(line + paper)
