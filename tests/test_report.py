@@ -482,6 +482,28 @@ def test_the_papers_order_is_checked_pair_by_pair_with_the_intervals(tmp_path):
     assert "left_turn: `scenerep` 20 [11, 33] below `mst` 90 [79, 96] (paper 94 > 88)" in block
 
 
+def test_seeds_that_disagree_do_not_resolve_a_pair_on_their_pooled_episodes(tmp_path):
+    """The double merge as it stands: mst seeds at 0, 0 and 62% pool to 21% with a Wilson
+    interval of [15, 28], disjoint from scenerep's one seed at 0% [0, 7]; the bootstrap over
+    mst's seeds reaches 0, so the pair is within noise, not resolved against the paper."""
+    pytest.importorskip("rliable")
+    root = tmp_path / "runs"
+    _evaluate(_run(root, "scenerep", "double_merge", 0), 0)
+    for seed, successes in enumerate((0, 0, 31)):
+        _evaluate(_run(root, "mst", "double_merge", seed), successes)
+    summary = build_report([root], tmp_path / "report", reps=REPS)
+    row = next(r for r in _rows(tmp_path / "report" / "ordering_test_best.csv")
+               if (r["agent_a"], r["agent_b"]) == ("scenerep", "mst"))
+    lo, hi = wilson_interval(31, 150)
+    assert float(row["wilson_b_lo"]) == pytest.approx(100 * lo, abs=1e-3) and float(row["wilson_b_lo"]) > float(
+        row["wilson_a_hi"])  # the pooled episodes alone would resolve it
+    assert float(row["interval_b_lo"]) == pytest.approx(0) and float(row["interval_b_hi"]) >= 100 * hi
+    assert (row["interval_a_lo"], row["interval_a_hi"]) == (row["wilson_a_lo"], row["wilson_a_hi"])  # one seed
+    assert row["verdict"] == "reversed, within noise"
+    assert "0 of 1 pairs in the paper's order, 0 of them resolved; 0 resolved against it." in (
+        summary.path.read_text())
+
+
 def test_the_slt_verdict_compares_settings_on_the_same_traffic_only(tmp_path):
     root = tmp_path / "runs"
     straight = {"junctions": "straight"}
@@ -537,8 +559,15 @@ def test_the_slt_question_compares_settings_with_and_without_the_slt(tmp_path):
     verdict = next(line for line in md.splitlines() if line.startswith("**Verdict"))
     # the highest SLT mean (scenerep 70) against mst 86: 16 points below, the pooled intervals
     assert "`scenerep` 70 ± 14" in verdict and "16 points below the best without it, `mst` 86 ± 6" in verdict
+    rows_b = {r["method"]: r for r in _rows(tmp_path / "report" / "table3_test_best.csv")
+              if r["scenario"] == "left_turn"}
     lo_s, hi_s = wilson_interval(70, 100)
-    lo_m, hi_m = wilson_interval(86, 100)
+    lo_m, hi_m = wilson_interval(86, 100)  # widened to each cell's bootstrap over its two seeds
+    lo_s, hi_s = min(lo_s, float(rows_b["scenerep"]["success_bootstrap_lo"]) / 100), max(
+        hi_s, float(rows_b["scenerep"]["success_bootstrap_hi"]) / 100)
+    lo_m, hi_m = min(lo_m, float(rows_b["mst"]["success_bootstrap_lo"]) / 100), max(
+        hi_m, float(rows_b["mst"]["success_bootstrap_hi"]) / 100)
+    assert f"[{100 * lo_s:.0f}, {100 * hi_s:.0f}]" in verdict and f"[{100 * lo_m:.0f}, {100 * hi_m:.0f}]" in verdict
     assert ("are disjoint" in verdict) == (hi_s < lo_m or hi_m < lo_s)
     assert "The paper: Proposed 94, MST 88." in verdict
     assert "### roundabout_a" not in md.split("## The SLT question")[1].split("\n## ")[0]

@@ -560,6 +560,15 @@ class Cell:
         return len(self.results)
 
     @property
+    def interval(self) -> tuple[float, float]:
+        """The success interval comparisons use: the Wilson interval over the pooled episodes,
+        widened to cover the bootstrap interval over seeds where there is one, so that seeds
+        which disagree (0, 0 and 62%) are not read as resolved on their pooled episodes alone."""
+        if self.bootstrap is None:
+            return self.wilson
+        return min(self.wilson[0], self.bootstrap[0]), max(self.wilson[1], self.bootstrap[1])
+
+    @property
     def few_seeds(self) -> bool:
         """Fewer training seeds than the paper's 5 (rule-based drivers have none)."""
         return self.trained and self.seeds < PAPER_SEEDS
@@ -647,6 +656,12 @@ def _seeds_text(cell: Cell) -> str:
     if not cell.trained:
         return "rule-based"
     return f"{cell.seeds} seed{'s' if cell.seeds != 1 else ''}{'†' if cell.few_seeds else ''}"
+
+
+def _seeds_note(cell: Cell) -> str:
+    """A cell's seed count after its interval in the ordering table (which interval it is)."""
+    return f", {_seeds_text(cell)}"
+
 
 
 # ----------------------------------------------------------------------------- the report
@@ -964,7 +979,9 @@ class _Report:
         (disjoint intervals: a difference these episodes resolve)."""
         self.add(f"{ORDERING_TITLE} ({self.checkpoint} checkpoint)", "",
                  "For every pair of our agents that the paper ranks on a scenario (its Table III success), "
-                 "our success with its Wilson 95% interval over the pooled test episodes. **holds**: ours in "
+                 "our success with its interval: the Wilson 95% interval over the pooled test episodes, "
+                 "widened to cover the bootstrap interval over seeds (B) where the cell has two seeds or more, "
+                 "so it carries the spread between seeds as well as the episodes' noise. **holds**: ours in "
                  "the paper's order with disjoint intervals; *holds, within noise*: in its order, intervals "
                  "overlapping; *reversed, within noise*; **reversed**: the other order, disjoint intervals. "
                  "Each agent is represented by its method with the most seeds (named in the row).", "")
@@ -984,20 +1001,21 @@ class _Report:
                         if pa == pb:
                             continue
                         ma, mb = ca.rates["success_rate"][0], cb.rates["success_rate"][0]
-                        apart = ca.wilson[0] > cb.wilson[1] or cb.wilson[0] > ca.wilson[1]
+                        ia, ib = ca.interval, cb.interval
+                        apart = ia[0] > ib[1] or ib[0] > ia[1]
                         verdict = ("**holds**" if apart else "*holds, within noise*") if ma > mb else \
                             ("**reversed**" if apart else "*reversed, within noise*")
                         if ma == mb:
                             verdict = "*tied*"
                         if verdict == "**reversed**":
-                            against.append(f"{sc}: `{a}` {_pct(ma)} {_interval(ca.wilson)} below `{b}` {_pct(mb)} "
-                                           f"{_interval(cb.wilson)} (paper {pa:.0f} > {pb:.0f})")
+                            against.append(f"{sc}: `{a}` {_pct(ma)} {_interval(ia)} below `{b}` {_pct(mb)} "
+                                           f"{_interval(ib)} (paper {pa:.0f} > {pb:.0f})")
                         rows.append([sc, f"`{a}` > `{b}` ({pa:.0f} > {pb:.0f})",
-                                     f"`{ca.key['method']}` {_pct(ma)} {_interval(ca.wilson)}",
-                                     f"`{cb.key['method']}` {_pct(mb)} {_interval(cb.wilson)}", verdict])
+                                     f"`{ca.key['method']}` {_pct(ma)} {_interval(ia)}{_seeds_note(ca)}",
+                                     f"`{cb.key['method']}` {_pct(mb)} {_interval(ib)}{_seeds_note(cb)}", verdict])
                         rows_csv.append([backend, sc, a, b, pa, pb, ca.key["method"], cb.key["method"],
                                          100 * ma, 100 * mb, *_pct_pair(ca.wilson), *_pct_pair(cb.wilson),
-                                         verdict.strip("*")])
+                                         *_pct_pair(ia), *_pct_pair(ib), verdict.strip("*")])
             if rows:
                 held = sum("holds" in r[-1] for r in rows)
                 resolved = sum(r[-1] == "**holds**" for r in rows)
@@ -1014,7 +1032,7 @@ class _Report:
         name = self.csv(f"ordering_{self.split}_{self.checkpoint}.csv",
                         ["backend", "scenario", "agent_a", "agent_b", "paper_a", "paper_b", "method_a", "method_b",
                          "success_a", "success_b", "wilson_a_lo", "wilson_a_hi", "wilson_b_lo", "wilson_b_hi",
-                         "verdict"], rows_csv)
+                         "interval_a_lo", "interval_a_hi", "interval_b_lo", "interval_b_hi", "verdict"], rows_csv)
         self.add(f"CSV (percent): `{name}`.", "")
 
     def table4(self) -> None:
@@ -1303,11 +1321,13 @@ class _Report:
         (m1, c1), (m2, c2) = w, wo
         d = 100 * (c1.rates["success_rate"][0] - c2.rates["success_rate"][0])
         gap = f"{abs(d):.0f} points {'above' if d > 0 else 'below'}" if round(d) else "level with"
-        disjoint = c1.wilson[1] < c2.wilson[0] or c2.wilson[1] < c1.wilson[0]
+        i1, i2 = c1.interval, c2.interval
+        disjoint = i1[1] < i2[0] or i2[1] < i1[0]
         return (f"**Verdict ({self.checkpoint} checkpoint, {where}, settings with {seeds}):** the best setting "
-                f"with the SLT, `{m1}` {_pm(*c1.rates['success_rate'])} {_interval(c1.wilson)} "
+                f"with the SLT, `{m1}` {_pm(*c1.rates['success_rate'])} {_interval(i1)} "
                 f"({_seeds_text(c1)}), is {gap} the best without it, `{m2}` {_pm(*c2.rates['success_rate'])} "
-                f"{_interval(c2.wilson)} ({_seeds_text(c2)}); the intervals "
+                f"{_interval(i2)} ({_seeds_text(c2)}); the intervals (Wilson over the pooled episodes, widened "
+                "to the bootstrap over seeds where there are two or more) "
                 f"{'are disjoint' if disjoint else 'overlap, so the difference is not resolved'}.")
 
     def curves(self) -> None:
