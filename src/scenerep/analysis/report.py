@@ -975,8 +975,8 @@ class _Report:
 
     def ordering(self) -> None:
         """Where the paper's order of methods holds on our scenarios: every pair of agents
-        the paper ranks on a scenario, ours beside it, with the Wilson intervals of success
-        (disjoint intervals: a difference these episodes resolve)."""
+        the paper ranks on a scenario, ours beside it, with each cell's interval of success
+        (`Cell.interval`; disjoint intervals: a difference these runs resolve)."""
         self.add(f"{ORDERING_TITLE} ({self.checkpoint} checkpoint)", "",
                  "For every pair of our agents that the paper ranks on a scenario (its Table III success), "
                  "our success with its interval: the Wilson 95% interval over the pooled test episodes, "
@@ -1281,8 +1281,8 @@ class _Report:
     def _slt_verdict(self, scenario: str, ranked: list[tuple[str, str, Cell]]) -> str:
         """One sentence per traffic setting that has runs on both sides: the highest mean
         success with the SLT against the highest without it on the same traffic (each side's
-        settings with two seeds or more, where it has any), and whether their Wilson
-        intervals are disjoint. Runs on other traffic are not compared: the traffic moves
+        settings with two seeds or more, where it has any), and whether their intervals
+        (`Cell.interval`) are disjoint. Runs on other traffic are not compared: the traffic moves
         success as much as the SLT does (the left turn's `junctions straight` against its
         default)."""
         groups: dict[tuple[tuple[str, object], ...], list[tuple[str, str, Cell]]] = {}
@@ -1644,7 +1644,9 @@ def readme_block(report_md: str, report_dir: str, plans: list[str] | None = None
         bullets = [line for line in ordering.splitlines() if line.startswith("- **")]
         if bullets:
             body += ("\n\n#### The paper's order of methods\n\nPairs of our agents the paper ranks, with "
-                     "intervals resolved (disjoint Wilson 95% intervals) or not; every pair is in the report.\n\n"
+                     "intervals resolved or not (disjoint Wilson 95% intervals over the pooled episodes, each widened "
+                     "to its bootstrap interval over seeds where a cell has two or more); every pair is in the "
+                     "report.\n\n"
                      + "\n".join(bullets))
     command = f"scenerep report results --out {report_dir}" + "".join(f" --plan {p}" for p in plans or [])
     missing = ", the cells of the plan still missing" if plans else ""
