@@ -659,9 +659,9 @@ def _seeds_text(cell: Cell) -> str:
 
 
 def _seeds_note(cell: Cell) -> str:
-    """A cell's seed count after its interval in the ordering table (which interval it is)."""
+    """A cell's seed count after its interval in the ordering table: one seed's interval is
+    its Wilson interval alone, several seeds' is widened to their bootstrap."""
     return f", {_seeds_text(cell)}"
-
 
 
 # ----------------------------------------------------------------------------- the report
@@ -849,7 +849,8 @@ class _Report:
                  "`paper`: the paper's number for that method and scenario (SMARTS; one number, no spread).", "")
         if self.rl is None:
             self.add("**rliable could not be imported**: the bootstrap intervals (B), the interquartile mean "
-                     "and the probability of improvement are skipped (`pip install rliable`).", "")
+                     "and the probability of improvement are skipped, and the order check and the SLT verdicts "
+                     "use the Wilson intervals alone (`pip install rliable`).", "")
         differing = [f"{agent}: {', '.join(keys)}" for agent, keys in
                      sorted(self.found.differing.items(), key=lambda kv: AGENT_ORDER.index(kv[0])
                             if kv[0] in AGENT_ORDER else len(AGENT_ORDER)) if keys]
