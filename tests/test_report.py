@@ -557,16 +557,19 @@ def test_the_slt_question_compares_settings_with_and_without_the_slt(tmp_path):
         "momentum", "10", "False", "False")
     md = summary.path.read_text()
     verdict = next(line for line in md.splitlines() if line.startswith("**Verdict"))
-    # the highest SLT mean (scenerep 70) against mst 86: 16 points below, the pooled intervals
+    # the highest SLT mean (scenerep 70) against mst 86: 16 points below, the widened intervals
     assert "`scenerep` 70 ± 14" in verdict and "16 points below the best without it, `mst` 86 ± 6" in verdict
     rows_b = {r["method"]: r for r in _rows(tmp_path / "report" / "table3_test_best.csv")
               if r["scenario"] == "left_turn"}
-    lo_s, hi_s = wilson_interval(70, 100)
-    lo_m, hi_m = wilson_interval(86, 100)  # widened to each cell's bootstrap over its two seeds
-    lo_s, hi_s = min(lo_s, float(rows_b["scenerep"]["success_bootstrap_lo"]) / 100), max(
-        hi_s, float(rows_b["scenerep"]["success_bootstrap_hi"]) / 100)
-    lo_m, hi_m = min(lo_m, float(rows_b["mst"]["success_bootstrap_lo"]) / 100), max(
-        hi_m, float(rows_b["mst"]["success_bootstrap_hi"]) / 100)
+
+    def widened(method: str, successes: int) -> tuple[float, float]:
+        """The pooled Wilson interval widened to the cell's bootstrap over its two seeds."""
+        lo, hi = wilson_interval(successes, 100)
+        row = rows_b[method]
+        return (min(lo, float(row["success_bootstrap_lo"]) / 100),
+                max(hi, float(row["success_bootstrap_hi"]) / 100))
+
+    (lo_s, hi_s), (lo_m, hi_m) = widened("scenerep", 70), widened("mst", 86)
     assert f"[{100 * lo_s:.0f}, {100 * hi_s:.0f}]" in verdict and f"[{100 * lo_m:.0f}, {100 * hi_m:.0f}]" in verdict
     assert ("are disjoint" in verdict) == (hi_s < lo_m or hi_m < lo_s)
     assert "The paper: Proposed 94, MST 88." in verdict

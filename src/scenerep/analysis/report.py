@@ -568,6 +568,11 @@ class Cell:
             return self.wilson
         return min(self.wilson[0], self.bootstrap[0]), max(self.wilson[1], self.bootstrap[1])
 
+    def resolved_from(self, other: Cell) -> bool:
+        """Whether this cell's success and `other`'s are told apart: disjoint intervals."""
+        (lo, hi), (other_lo, other_hi) = self.interval, other.interval
+        return lo > other_hi or other_lo > hi
+
     @property
     def few_seeds(self) -> bool:
         """Fewer training seeds than the paper's 5 (rule-based drivers have none)."""
@@ -656,12 +661,6 @@ def _seeds_text(cell: Cell) -> str:
     if not cell.trained:
         return "rule-based"
     return f"{cell.seeds} seed{'s' if cell.seeds != 1 else ''}{'†' if cell.few_seeds else ''}"
-
-
-def _seeds_note(cell: Cell) -> str:
-    """A cell's seed count after its interval in the ordering table: one seed's interval is
-    its Wilson interval alone, several seeds' is widened to their bootstrap."""
-    return f", {_seeds_text(cell)}"
 
 
 # ----------------------------------------------------------------------------- the report
@@ -1003,7 +1002,7 @@ class _Report:
                             continue
                         ma, mb = ca.rates["success_rate"][0], cb.rates["success_rate"][0]
                         ia, ib = ca.interval, cb.interval
-                        apart = ia[0] > ib[1] or ib[0] > ia[1]
+                        apart = ca.resolved_from(cb)
                         verdict = ("**holds**" if apart else "*holds, within noise*") if ma > mb else \
                             ("**reversed**" if apart else "*reversed, within noise*")
                         if ma == mb:
@@ -1012,8 +1011,8 @@ class _Report:
                             against.append(f"{sc}: `{a}` {_pct(ma)} {_interval(ia)} below `{b}` {_pct(mb)} "
                                            f"{_interval(ib)} (paper {pa:.0f} > {pb:.0f})")
                         rows.append([sc, f"`{a}` > `{b}` ({pa:.0f} > {pb:.0f})",
-                                     f"`{ca.key['method']}` {_pct(ma)} {_interval(ia)}{_seeds_note(ca)}",
-                                     f"`{cb.key['method']}` {_pct(mb)} {_interval(ib)}{_seeds_note(cb)}", verdict])
+                                     f"`{ca.key['method']}` {_pct(ma)} {_interval(ia)}, {_seeds_text(ca)}",
+                                     f"`{cb.key['method']}` {_pct(mb)} {_interval(ib)}, {_seeds_text(cb)}", verdict])
                         rows_csv.append([backend, sc, a, b, pa, pb, ca.key["method"], cb.key["method"],
                                          100 * ma, 100 * mb, *_pct_pair(ca.wilson), *_pct_pair(cb.wilson),
                                          *_pct_pair(ia), *_pct_pair(ib), verdict.strip("*")])
@@ -1323,7 +1322,7 @@ class _Report:
         d = 100 * (c1.rates["success_rate"][0] - c2.rates["success_rate"][0])
         gap = f"{abs(d):.0f} points {'above' if d > 0 else 'below'}" if round(d) else "level with"
         i1, i2 = c1.interval, c2.interval
-        disjoint = i1[1] < i2[0] or i2[1] < i1[0]
+        disjoint = c1.resolved_from(c2)
         return (f"**Verdict ({self.checkpoint} checkpoint, {where}, settings with {seeds}):** the best setting "
                 f"with the SLT, `{m1}` {_pm(*c1.rates['success_rate'])} {_interval(i1)} "
                 f"({_seeds_text(c1)}), is {gap} the best without it, `{m2}` {_pm(*c2.rates['success_rate'])} "
